@@ -1,0 +1,147 @@
+# The pipeline: params.yaml -> sim trials -> blocks -> models -> predictions / closed loop -> report.
+# Each stage lists its own code and exactly the params it reads.
+stages:
+  collect:
+    foreach: ${classes}
+    do:
+      cmd: python stages/collect.py ${key}
+      deps:
+        - stages/collect.py
+        - pipeline/config.py
+        - pipeline/sim
+        - pipeline/control/damping.py
+        - pipeline/data/trial.py
+        - pipeline/data/collect.py
+      params:
+        - classes.${key}
+        - sim
+        - collect
+      outs:
+        - data/trials/${key}
+
+  preprocess:
+    cmd: python stages/preprocess.py
+    deps:
+      - stages/preprocess.py
+      - pipeline/config.py
+      - pipeline/data
+      - pipeline/evaluation/embedding.py
+      - data/trials
+    params:
+      - preprocess
+    outs:
+      - data/blocks
+      - plots/embedding.png
+    metrics:
+      - metrics/embedding.json
+
+  train:
+    foreach: ${models}
+    do:
+      cmd: python stages/train.py ${key}
+      deps:
+        - stages/train.py
+        - pipeline/config.py
+        - pipeline/models
+        - pipeline/data/datasets.py
+        - data/blocks
+      params:
+        - models.${key}
+        - train
+        - preprocess.history_blocks
+      outs:
+        - models/${key}
+      plots:
+        - plots/train/${key}.csv:
+            x: epoch
+            y: [train_loss, val_loss]
+
+  evaluate:
+    foreach: ${models}
+    do:
+      cmd: python stages/evaluate.py ${key}
+      deps:
+        - stages/evaluate.py
+        - pipeline/evaluation/horizon.py
+        - pipeline/models
+        - data/blocks
+        - models/${key}
+      params:
+        - evaluate
+        - preprocess.history_blocks
+      metrics:
+        - metrics/evaluate/${key}.json
+      plots:
+        - plots/evaluate/${key}.csv:
+            x: horizon
+            y: mse_mm2
+
+  evaluate_baseline:
+    cmd: python stages/evaluate.py --baseline const_velocity
+    deps:
+      - stages/evaluate.py
+      - pipeline/evaluation/horizon.py
+      - data/blocks
+    params:
+      - evaluate
+      - preprocess.history_blocks
+    metrics:
+      - metrics/evaluate/const_velocity.json
+    plots:
+      - plots/evaluate/const_velocity.csv:
+          x: horizon
+          y: mse_mm2
+
+  mpc:
+    foreach: ${models}
+    do:
+      cmd: python stages/mpc.py ${key}
+      deps:
+        - stages/mpc.py
+        - pipeline/control
+        - pipeline/sim
+        - pipeline/models
+        - pipeline/evaluation/closed_loop.py
+        - data/blocks/stats.json
+        - models/${key}
+      params:
+        - mpc
+        - sim
+        - classes
+        - preprocess.history_blocks
+        - preprocess.block_size
+      metrics:
+        - metrics/mpc/${key}.json
+      outs:
+        - plots/mpc/${key}
+
+  mpc_baseline:
+    cmd: python stages/mpc.py --baseline tracking
+    deps:
+      - stages/mpc.py
+      - pipeline/control
+      - pipeline/sim
+      - pipeline/evaluation/closed_loop.py
+    params:
+      - mpc
+      - sim
+      - classes
+      - collect.general_gains
+    metrics:
+      - metrics/mpc/tracking.json
+    outs:
+      - plots/mpc/tracking
+
+  report:
+    cmd: python stages/report.py
+    deps:
+      - stages/report.py
+      - pipeline/evaluation/report.py
+      - metrics
+      - plots
+    params:
+      - seed
+      - train.seeds
+      - models
+    outs:
+      - reports

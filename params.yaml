@@ -1,0 +1,206 @@
+# cutting-dynamics parameters. Validated against pipeline/config.py before any stage runs.
+# Units: SI (m, s, N, Pa, J/m^2). Object classes are keyed by name; nothing else lists them.
+seed: 0
+
+sim:
+  control_hz: 200.0          # 5 ms control period (the paper's sampling)
+  substeps: 2                # physics steps per control step
+  gui: false
+  sensor_noise_n: 0.05       # F/T sensor force noise (std, N)
+  knife_length: 0.20
+  knife_height: 0.04
+  knife_mass: 0.15
+  start_clearance: 0.02      # the knife edge starts this far above the object (free space first)
+  collect_timeout_s: 40.0
+  torque_stop_s: 0.5         # protective stop after this long at a joint torque limit
+  torque_limit_scale: 1.0
+
+collect:
+  seed: 0
+  test_ka: [0.002, 0.003, 0.005]   # test split: test_repetitions x these Ka values per class
+  train_trials: 34
+  val_trials: 15
+  gain_mix: {object: 0.4, class: 0.4, general: 0.2}
+  general_gains:             # "parameters that could accommodate all the classes"
+    kp: [2.0, 2.0, 2.0]
+    ka: [0.003, 0.003, 0.003]
+    descent_rate: 0.004
+    saw_amplitude: 0.015
+    saw_frequency: 0.5
+
+classes:
+  banana:
+    split: seen
+    shape: cylinder
+    size: {width: [0.030, 0.038], height: [0.030, 0.036], length: [0.10, 0.14], wall: [0.002, 0.003]}
+    material: {flesh_toughness: 20.0, skin_toughness: 120.0, skin_thickness: 0.002, stiffness: 1.0e5,
+               mu_static: 0.35, mu_kinetic: 0.25, flank_pressure: 800.0, damping: 2.0}
+    gains:
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.005, 0.005, 0.005], descent_rate: 0.006, saw_amplitude: 0.010, saw_frequency: 0.4}
+      object_jitter: 0.2
+    trials: {train: 6, val: 3, test_repetitions: 2}
+  pepper:
+    split: seen
+    shape: shell
+    size: {width: [0.060, 0.080], height: [0.060, 0.075], length: [0.07, 0.09], wall: [0.005, 0.007]}
+    material: {flesh_toughness: 150.0, skin_toughness: 400.0, skin_thickness: 0.001, stiffness: 1.1e7,
+               mu_static: 0.8, mu_kinetic: 0.3, flank_pressure: 1500.0, damping: 3.0}
+    gains:
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.005, saw_amplitude: 0.015, saw_frequency: 0.6}
+      object_jitter: 0.2
+    trials: {train: 6, val: 3, test_repetitions: 2}
+  cucumber:
+    split: seen
+    shape: cylinder
+    size: {width: [0.035, 0.045], height: [0.035, 0.045], length: [0.15, 0.20], wall: [0.002, 0.003]}
+    material: {flesh_toughness: 125.0, skin_toughness: 450.0, skin_thickness: 0.0015, stiffness: 2.5e6,
+               mu_static: 0.5, mu_kinetic: 0.35, flank_pressure: 2500.0, damping: 5.0}
+    gains:
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.004, saw_amplitude: 0.015, saw_frequency: 0.5}
+      object_jitter: 0.2
+    trials: {train: 6, val: 3, test_repetitions: 2}
+  cake:
+    split: seen
+    shape: box
+    size: {width: [0.050, 0.070], height: [0.040, 0.060], length: [0.08, 0.12], wall: [0.002, 0.003]}
+    material: {flesh_toughness: 8.0, skin_toughness: 15.0, skin_thickness: 0.002, stiffness: 5.0e3,
+               mu_static: 0.15, mu_kinetic: 0.12, flank_pressure: 100.0, damping: 1.0}
+    gains:
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.006, 0.006, 0.006], descent_rate: 0.008, saw_amplitude: 0.005, saw_frequency: 0.2}
+      object_jitter: 0.2
+    trials: {train: 6, val: 2, test_repetitions: 2}
+  eggplant:
+    split: seen
+    shape: cylinder
+    size: {width: [0.055, 0.070], height: [0.055, 0.070], length: [0.15, 0.20], wall: [0.002, 0.003]}
+    material: {flesh_toughness: 110.0, skin_toughness: 600.0, skin_thickness: 0.0015, stiffness: 1.5e6,
+               mu_static: 0.9, mu_kinetic: 0.5, flank_pressure: 5000.0, damping: 8.0}
+    gains:
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.003, saw_amplitude: 0.020, saw_frequency: 0.7}
+      object_jitter: 0.2
+    trials: {train: 5, val: 2, test_repetitions: 2}
+  zucchini:
+    split: seen
+    shape: cylinder
+    size: {width: [0.035, 0.045], height: [0.035, 0.045], length: [0.15, 0.20], wall: [0.002, 0.003]}
+    material: {flesh_toughness: 100.0, skin_toughness: 350.0, skin_thickness: 0.001, stiffness: 2.0e6,
+               mu_static: 0.55, mu_kinetic: 0.4, flank_pressure: 2500.0, damping: 5.0}
+    gains:
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.004, saw_amplitude: 0.015, saw_frequency: 0.5}
+      object_jitter: 0.2
+    trials: {train: 5, val: 2, test_repetitions: 0}
+  cheese:
+    split: unseen
+    shape: box
+    size: {width: [0.040, 0.060], height: [0.025, 0.040], length: [0.06, 0.10], wall: [0.002, 0.003]}
+    material: {flesh_toughness: 60.0, skin_toughness: 80.0, skin_thickness: 0.001, stiffness: 3.0e5,
+               mu_static: 0.9, mu_kinetic: 0.7, flank_pressure: 3000.0, damping: 6.0}
+    gains:
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.004, saw_amplitude: 0.010, saw_frequency: 0.5}
+      object_jitter: 0.2
+    trials: {train: 0, val: 0, test_repetitions: 2}
+  potato:
+    split: unseen
+    shape: cylinder
+    size: {width: [0.050, 0.065], height: [0.040, 0.055], length: [0.08, 0.11], wall: [0.002, 0.003]}
+    material: {flesh_toughness: 75.0, skin_toughness: 160.0, skin_thickness: 0.001, stiffness: 2.0e6,
+               mu_static: 0.6, mu_kinetic: 0.4, flank_pressure: 4000.0, damping: 6.0}
+    gains:
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.003, saw_amplitude: 0.020, saw_frequency: 0.6}
+      object_jitter: 0.2
+    trials: {train: 0, val: 0, test_repetitions: 2}
+  lemon:
+    split: unseen
+    shape: cylinder
+    size: {width: [0.050, 0.060], height: [0.050, 0.060], length: [0.06, 0.08], wall: [0.002, 0.003]}
+    material: {flesh_toughness: 40.0, skin_toughness: 700.0, skin_thickness: 0.004, stiffness: 8.0e5,
+               mu_static: 0.7, mu_kinetic: 0.45, flank_pressure: 3000.0, damping: 5.0}
+    gains:
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.003, saw_amplitude: 0.020, saw_frequency: 0.7}
+      object_jitter: 0.2
+    trials: {train: 0, val: 0, test_repetitions: 2}
+
+preprocess:
+  source: sim                # sim | recordings (imported with python -m pipeline.recordings import)
+  block_size: 10             # M: 10 steps = 50 ms
+  history_blocks: 5          # blocks of context before the first prediction
+  max_horizon: 15            # future blocks kept per sample (0.75 s)
+  recordings:
+    dir: data/recordings
+    roles: {carrot: seen, potato: unseen}
+    val_fraction: 0.3
+  embedding:                 # the paper's Fig. 2: t-SNE of D1 = {p, f_s} vs D2 = {p, f_s, f_r}
+    trials: 24
+    perplexity: 30.0
+    n_iter: 3000
+    sequence_blocks: 5
+    max_points: 3000
+
+models:                      # one train/evaluate/mpc stage per variant; the paper's hyper-parameters
+  rnn:
+    label: RNN
+    arch: rnn
+    lr: 1.0e-4
+    weight_decay: 5.0e-4
+    stages:                  # DeepMPC-style: encoder, transition, end to end
+      - {lr: 1.0e-4, weight_decay: 5.0e-4, epochs: 20}
+      - {lr: 1.0e-4, weight_decay: 5.0e-4, epochs: 20}
+      - {lr: 1.0e-4, weight_decay: 3.0e-4, epochs: 20}
+  lstm:
+    label: LSTM
+    arch: lstm
+    lr: 2.0e-4
+    weight_decay: 3.0e-4
+  lstm_c:
+    label: LSTM-c
+    arch: lstm
+    lr: 1.0e-4
+    weight_decay: 2.0e-4
+    curriculum: true
+  lstm_lr_c:
+    label: LSTM-lr-c
+    arch: lstm
+    lr: 1.0e-4
+    weight_decay: 3.0e-4
+    gamma: 0.5
+    curriculum: true
+
+train:
+  seeds: [0]
+  horizon: 5                 # H in blocks
+  epochs_per_horizon: 10
+  final_epochs: 20
+  batch_size: 64
+  num_threads: 1
+  max_train_samples: 0
+
+evaluate:
+  max_horizon: 15
+  test_horizon: 5
+
+mpc:
+  planner: shooting          # shooting (the paper's) | cem | mppi
+  n_candidates: 25
+  horizon: 5
+  ka: 0.003
+  kp_x: 2.0
+  trials_per_class: 5
+  timeout_s: 60.0
+  seed: 0
+  workers: 2
+  cem_iterations: 3
+  cem_elite: 5
+  mppi_lambda: 1.0
+  oracle: false
+  baseline_tracking: true
+  cost:
+    c_cut: 1.0
+    c_saw: 1.0
+    c_v: 1.0e-4
+    d: 0.02
+    eps: 0.005
+  sampling:
+    fy: [-15.0, 15.0]
+    fz: [0.0, 20.0]
+    warm_start: true
+    noise_std: [5.0, 5.0]

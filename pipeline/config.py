@@ -1,0 +1,463 @@
+"""The params schema: every key of ``params.yaml`` with its type, default and bounds.
+
+``load_params()`` merges ``params.yaml`` (and optional profile files from ``conf/``, and
+``dotted.key=value`` overrides) onto the structured schema and validates it *before* any
+stage does work.  Every error is a :class:`ParamsError` whose message names the dotted key.
+
+Bounds live in each field's metadata (``ge``, ``gt``, ``le``, ``choices``) so one walker
+checks them all; cross-key rules (split totals, horizons vs. data) are in ``_check_rules``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+PARAMS_FILE = "params.yaml"
+
+
+class ParamsError(ValueError):
+    """A params value is wrong; the message starts with the dotted key."""
+
+
+def _f(default: Any = dataclasses.MISSING, *, factory: Any = None, **bounds: Any) -> Any:
+    """A dataclass field with bounds metadata (ge, gt, le, lt, choices, len)."""
+    if factory is not None:
+        return field(default_factory=factory, metadata=bounds)
+    return field(default=default, metadata=bounds)
+
+
+# --------------------------------------------------------------------------- classes
+@dataclass
+class SizeConfig:
+    """Object size ranges [min, max] in metres, sampled uniformly per trial.
+
+    ``width`` is along the blade (world Y, the sawing axis), ``height`` along Z (what the
+    knife must cut through), ``length`` along X (the object's long axis, across the blade).
+    For ``cylinder``/``shell`` the cross-section in the cutting (Y-Z) plane is an ellipse
+    of these width and height; ``wall`` is the shell's wall thickness.
+    """
+
+    width: List[float] = _f(factory=lambda: [0.04, 0.05], len=2, gt=0)
+    height: List[float] = _f(factory=lambda: [0.04, 0.05], len=2, gt=0)
+    length: List[float] = _f(factory=lambda: [0.10, 0.15], len=2, gt=0)
+    wall: List[float] = _f(factory=lambda: [0.005, 0.008], len=2, gt=0)
+
+
+@dataclass
+class MaterialConfig:
+    """Constants of the knife-object force law (DESIGN §4). SI units.
+
+    Toughness is fracture energy per area (J/m^2 = N/m): the fracture front advances when
+    the push force exceeds toughness x engaged edge length (reduced by 1/(1+xi^2) when
+    slicing).  ``stiffness`` is Young's modulus (Pa) of the elastic indentation before
+    fracture.  Flank friction is Coulomb with a normal pressure that grows with depth.
+    """
+
+    flesh_toughness: float = _f(100.0, gt=0)
+    skin_toughness: float = _f(200.0, gt=0)
+    skin_thickness: float = _f(0.001, ge=0)
+    stiffness: float = _f(1.0e6, gt=0)
+    mu_static: float = _f(0.6, ge=0)
+    mu_kinetic: float = _f(0.4, ge=0)
+    flank_pressure: float = _f(2000.0, ge=0)  # Pa of normal pressure on the flanks per m of depth... see sim docs
+    damping: float = _f(5.0, ge=0)  # N s/m viscous resistance of the flesh
+
+
+@dataclass
+class GainSet:
+    """Data-collection (tracking) controller gains: u = Ka (f_s - f_r), f_r = Ka^-1 (Kp e - dp_d).
+
+    ``kp`` and ``ka`` are the diagonals (X, Y, Z).  The desired trajectory descends along
+    Z at ``descent_rate`` (m/s) and saws along Y with ``saw_amplitude`` (m, half of the
+    range) at ``saw_frequency`` (Hz); ``saw_frequency = 0`` means no sawing.
+    """
+
+    kp: List[float] = _f(factory=lambda: [2.0, 2.0, 2.0], len=3, ge=0)
+    ka: List[float] = _f(factory=lambda: [0.005, 0.005, 0.005], len=3, gt=0)
+    descent_rate: float = _f(0.004, gt=0)
+    saw_amplitude: float = _f(0.015, ge=0)
+    saw_frequency: float = _f(0.5, ge=0)
+
+
+@dataclass
+class ClassGains:
+    """The paper's mix of collection gains: tuned for the object (per trial jitter around
+    ``cls``), for the class (``cls``), and general ones (``collect.general_gains``)."""
+
+    cls: GainSet = field(default_factory=GainSet)
+    object_jitter: float = _f(0.2, ge=0, lt=1)  # relative spread of the object-tuned gains
+
+
+@dataclass
+class TrialCounts:
+    """How many collection trials of this class go to each split."""
+
+    train: int = _f(0, ge=0)
+    val: int = _f(0, ge=0)
+    test_repetitions: int = _f(0, ge=0)  # test trials = repetitions x len(collect.test_ka)
+
+
+@dataclass
+class ClassConfig:
+    split: str = _f("seen", choices=("seen", "unseen"))
+    shape: str = _f("cylinder", choices=("cylinder", "box", "shell"))
+    size: SizeConfig = field(default_factory=SizeConfig)
+    material: MaterialConfig = field(default_factory=MaterialConfig)
+    gains: ClassGains = field(default_factory=ClassGains)
+    trials: TrialCounts = field(default_factory=TrialCounts)
+
+
+# --------------------------------------------------------------------------- sim
+@dataclass
+class SimConfig:
+    control_hz: float = _f(200.0, gt=0)
+    substeps: int = _f(2, ge=1)  # physics steps per control step
+    gui: bool = False
+    sensor_noise_n: float = _f(0.05, ge=0)  # std of the F/T sensor's force noise
+    knife_length: float = _f(0.20, gt=0)
+    knife_height: float = _f(0.04, gt=0)
+    knife_mass: float = _f(0.15, gt=0)
+    start_clearance: float = _f(0.02, ge=0)  # knife edge starts this far above the object
+    collect_timeout_s: float = _f(40.0, gt=0)
+    torque_stop_s: float = _f(0.5, ge=0)  # protective stop after this long at a torque limit
+    torque_limit_scale: float = _f(1.0, gt=0)  # scales the Panda's published torque limits
+
+
+# --------------------------------------------------------------------------- collect
+@dataclass
+class CollectConfig:
+    seed: int = _f(0, ge=0)
+    test_ka: List[float] = _f(factory=lambda: [0.002, 0.003, 0.005], gt=0)
+    general_gains: GainSet = field(default_factory=GainSet)
+    # fraction of train/val trials that use object-tuned, class and general gains
+    gain_mix: Dict[str, float] = _f(
+        factory=lambda: {"object": 0.4, "class": 0.4, "general": 0.2}
+    )
+    # expected totals (DESIGN §5); the per-class counts must add up to these
+    train_trials: int = _f(34, ge=0)
+    val_trials: int = _f(15, ge=0)
+
+
+# --------------------------------------------------------------------------- preprocess
+@dataclass
+class RecordingsConfig:
+    """Real recordings imported by ``python -m pipeline.recordings import``."""
+
+    dir: str = "data/recordings"
+    roles: Dict[str, str] = _f(factory=dict)  # object name -> seen | unseen
+    val_fraction: float = _f(0.3, ge=0, lt=1)  # of the seen trials, to validation
+
+
+@dataclass
+class EmbeddingConfig:
+    trials: int = _f(24, ge=2)
+    perplexity: float = _f(30.0, gt=0)
+    n_iter: int = _f(3000, ge=250)
+    sequence_blocks: int = _f(5, ge=1)
+    max_points: int = _f(3000, ge=10)
+
+
+@dataclass
+class PreprocessConfig:
+    source: str = _f("sim", choices=("sim", "recordings"))
+    block_size: int = _f(10, ge=1)  # M, steps per block
+    history_blocks: int = _f(5, ge=1)  # blocks of history fed to the model before predicting
+    max_horizon: int = _f(15, ge=1)  # future blocks kept per sample (evaluation needs 15)
+    recordings: RecordingsConfig = field(default_factory=RecordingsConfig)
+    embedding: EmbeddingConfig = field(default_factory=EmbeddingConfig)
+
+
+# --------------------------------------------------------------------------- models
+@dataclass
+class StageConfig:
+    """One row of the paper's hyper-parameter table (RNN has three: one per stage)."""
+
+    lr: float = _f(1e-4, gt=0)
+    weight_decay: float = _f(0.0, ge=0)
+    epochs: int = _f(10, ge=0)
+
+
+@dataclass
+class ModelConfig:
+    label: str = ""  # name in tables and figures (e.g. LSTM-lr-c)
+    arch: str = _f("lstm", choices=("lstm", "rnn"))
+    lr: float = _f(1e-4, gt=0)
+    weight_decay: float = _f(0.0, ge=0)
+    gamma: Optional[float] = _f(None, gt=0, le=1)  # LR x gamma at each horizon change
+    curriculum: bool = False  # horizon 1 -> train.horizon
+    stages: List[StageConfig] = _f(factory=list)  # rnn: the three training stages
+
+
+# --------------------------------------------------------------------------- train
+@dataclass
+class TrainConfig:
+    seeds: List[int] = _f(factory=lambda: [0], ge=0)
+    horizon: int = _f(5, ge=1)  # H, blocks predicted in the loss
+    epochs_per_horizon: int = _f(10, ge=1)
+    final_epochs: int = _f(20, ge=1)
+    batch_size: int = _f(64, ge=1)
+    num_threads: int = _f(1, ge=1)
+    max_train_samples: int = _f(0, ge=0)  # 0 = all; profiles shrink it
+
+
+# --------------------------------------------------------------------------- evaluate
+@dataclass
+class EvaluateConfig:
+    max_horizon: int = _f(15, ge=1)
+    test_horizon: int = _f(5, ge=1)
+
+
+# --------------------------------------------------------------------------- mpc
+@dataclass
+class CostConfig:
+    """The paper's Appendix cost: c_cut (p_z - p_table)^2 + c_saw max(0,|p_y - p_c| - d + eps)^2 + c_v |v|^2."""
+
+    c_cut: float = _f(1.0, ge=0)
+    c_saw: float = _f(1.0, ge=0)
+    c_v: float = _f(1e-4, ge=0)
+    d: float = _f(0.02, gt=0)
+    eps: float = _f(0.005, ge=0)
+
+
+@dataclass
+class SamplingConfig:
+    """How candidate f_r sequences (Y, Z) are drawn."""
+
+    fy: List[float] = _f(factory=lambda: [-15.0, 15.0], len=2)
+    fz: List[float] = _f(factory=lambda: [0.0, 20.0], len=2)
+    warm_start: bool = True  # include the shifted previous best plan as a candidate
+    noise_std: List[float] = _f(factory=lambda: [5.0, 5.0], len=2, ge=0)  # for cem/mppi
+
+
+@dataclass
+class MpcConfig:
+    planner: str = _f("shooting", choices=("shooting", "cem", "mppi", "oracle"))
+    n_candidates: int = _f(25, ge=1)
+    horizon: int = _f(5, ge=1)
+    ka: float = _f(0.003, gt=0)
+    kp_x: float = _f(2.0, ge=0)  # set-point stiffness holding X
+    trials_per_class: int = _f(5, ge=1)
+    timeout_s: float = _f(60.0, gt=0)
+    seed: int = _f(0, ge=0)
+    workers: int = _f(2, ge=1)
+    cem_iterations: int = _f(3, ge=1)
+    cem_elite: int = _f(5, ge=1)
+    mppi_lambda: float = _f(1.0, gt=0)
+    oracle: bool = False  # also run the simulator-scored planner (upper bound)
+    baseline_tracking: bool = True  # also run the tracking controller with general gains
+    cost: CostConfig = field(default_factory=CostConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+
+
+@dataclass
+class Params:
+    seed: int = _f(0, ge=0)
+    classes: Dict[str, ClassConfig] = _f(factory=dict)
+    sim: SimConfig = field(default_factory=SimConfig)
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    models: Dict[str, ModelConfig] = _f(factory=dict)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    mpc: MpcConfig = field(default_factory=MpcConfig)
+
+
+# --------------------------------------------------------------------------- loading
+def _check_value(path: str, value: Any, meta: dict) -> None:
+    if value is None:
+        return
+    if "len" in meta and len(value) != meta["len"]:
+        raise ParamsError(f"{path}: expected {meta['len']} values, got {len(value)}")
+    items = value if isinstance(value, (list, tuple)) else [value]
+    for v in items:
+        if isinstance(v, bool) or not isinstance(v, (int, float, str)):
+            continue
+        if "choices" in meta and v not in meta["choices"]:
+            raise ParamsError(f"{path}: '{v}' is not one of {', '.join(meta['choices'])}")
+        if isinstance(v, str):
+            continue
+        if v != v or v in (float("inf"), float("-inf")):
+            raise ParamsError(f"{path}: must be finite, got {v}")
+        if "ge" in meta and v < meta["ge"]:
+            raise ParamsError(f"{path}: must be >= {meta['ge']}, got {v}")
+        if "gt" in meta and v <= meta["gt"]:
+            raise ParamsError(f"{path}: must be > {meta['gt']}, got {v}")
+        if "le" in meta and v > meta["le"]:
+            raise ParamsError(f"{path}: must be <= {meta['le']}, got {v}")
+        if "lt" in meta and v >= meta["lt"]:
+            raise ParamsError(f"{path}: must be < {meta['lt']}, got {v}")
+
+
+def _walk(obj: Any, path: str) -> None:
+    """Check every dataclass field's bounds, recursing into dicts and lists."""
+    if dataclasses.is_dataclass(obj):
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            sub = f"{path}.{f.name}" if path else f.name
+            _check_value(sub, value, dict(f.metadata))
+            _walk(value, sub)
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            _walk(v, f"{path}.{k}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            _walk(v, f"{path}[{i}]")
+
+
+def _check_rules(p: Params) -> None:
+    """Rules that involve more than one key."""
+    if not p.classes:
+        raise ParamsError("classes: the class list is empty; define at least one object class")
+    for name, c in p.classes.items():
+        s = c.size
+        for key in ("width", "height", "length", "wall"):
+            lo, hi = getattr(s, key)
+            if lo > hi:
+                raise ParamsError(f"classes.{name}.size.{key}: min {lo} > max {hi}")
+        if c.material.mu_kinetic > c.material.mu_static:
+            raise ParamsError(
+                f"classes.{name}.material.mu_kinetic: {c.material.mu_kinetic} exceeds "
+                f"mu_static {c.material.mu_static} (static friction must be >= kinetic)"
+            )
+        if c.shape == "shell" and s.wall[1] * 2 >= s.width[0]:
+            raise ParamsError(f"classes.{name}.size.wall: a shell wall must be thinner than half the width")
+        if c.split == "unseen" and (c.trials.train or c.trials.val):
+            raise ParamsError(f"classes.{name}.trials: an unseen class has no train/val trials")
+        if s.width[1] >= p.sim.knife_length:
+            raise ParamsError(
+                f"classes.{name}.size.width: {s.width[1]} m is not shorter than the blade "
+                f"(sim.knife_length = {p.sim.knife_length} m)"
+            )
+    seen = [n for n, c in p.classes.items() if c.split == "seen"]
+    if p.preprocess.source == "sim":
+        if not seen:
+            raise ParamsError("classes: no class has split 'seen'; nothing to train on")
+        for key, total in (("train", p.collect.train_trials), ("val", p.collect.val_trials)):
+            got = sum(getattr(c.trials, key) for c in p.classes.values())
+            if got != total:
+                raise ParamsError(
+                    f"collect.{key}_trials: is {total} but classes.*.trials.{key} add up to {got}"
+                )
+    mix = p.collect.gain_mix
+    if set(mix) != {"object", "class", "general"}:
+        raise ParamsError("collect.gain_mix: needs exactly the keys object, class, general")
+    if any(v < 0 for v in mix.values()) or abs(sum(mix.values()) - 1.0) > 1e-6:
+        raise ParamsError(f"collect.gain_mix: fractions must be >= 0 and add up to 1, got {dict(mix)}")
+    if not p.models:
+        raise ParamsError("models: no model variant is configured")
+    for name, m in p.models.items():
+        if m.arch == "rnn" and not m.stages:
+            raise ParamsError(f"models.{name}.stages: an rnn needs its training stages")
+        if m.gamma is not None and not m.curriculum:
+            raise ParamsError(f"models.{name}.gamma: learning-rate decay needs curriculum: true")
+    if p.evaluate.max_horizon > p.preprocess.max_horizon:
+        raise ParamsError(
+            f"evaluate.max_horizon: {p.evaluate.max_horizon} exceeds the blocks kept by "
+            f"preprocess.max_horizon ({p.preprocess.max_horizon})"
+        )
+    for key, h in (("train.horizon", p.train.horizon), ("evaluate.test_horizon", p.evaluate.test_horizon),
+                   ("mpc.horizon", p.mpc.horizon)):
+        if h > p.preprocess.max_horizon:
+            raise ParamsError(f"{key}: {h} exceeds preprocess.max_horizon ({p.preprocess.max_horizon})")
+    for role_obj, role in p.preprocess.recordings.roles.items():
+        if role not in ("seen", "unseen"):
+            raise ParamsError(f"preprocess.recordings.roles.{role_obj}: '{role}' is not seen or unseen")
+    for key in ("fy", "fz"):
+        lo, hi = getattr(p.mpc.sampling, key)
+        if lo >= hi:
+            raise ParamsError(f"mpc.sampling.{key}: min {lo} must be below max {hi}")
+    if p.mpc.cem_elite > p.mpc.n_candidates:
+        raise ParamsError(f"mpc.cem_elite: {p.mpc.cem_elite} exceeds mpc.n_candidates ({p.mpc.n_candidates})")
+
+
+def _profile_files(root: Path, profiles: Sequence[str]) -> List[Path]:
+    files = []
+    for name in profiles:
+        path = Path(name)
+        if not path.suffix:
+            path = root / "conf" / f"{name}.yaml"
+        elif not path.is_absolute():
+            path = root / path
+        if not path.exists():
+            raise ParamsError(f"profile: no file {path}")
+        files.append(path)
+    return files
+
+
+def _parse_override(item: str) -> DictConfig:
+    if "=" not in item:
+        raise ParamsError(f"override '{item}': expected dotted.key=value")
+    return OmegaConf.from_dotlist([item])
+
+
+def load_params(
+    root: Path | str | None = None,
+    overrides: Sequence[str] = (),
+    profiles: Optional[Sequence[str]] = None,
+) -> Params:
+    """Load and validate ``root/params.yaml`` + profiles + ``dotted.key=value`` overrides.
+
+    ``profiles`` are names of ``conf/*.yaml`` files (or paths) merged in order.  Stages
+    call this with no profiles: a profiled run writes the merged file as its params.yaml
+    (:func:`write_profiled_params`) so DVC tracks exactly what the stages read.
+    """
+    root = Path(root) if root is not None else Path.cwd()
+    params_path = root / PARAMS_FILE
+    if not params_path.exists():
+        raise ParamsError(f"{params_path}: no params file")
+    profiles = list(profiles or [])
+    try:
+        layers = [OmegaConf.load(params_path)]
+        layers += [OmegaConf.load(f) for f in _profile_files(root, profiles)]
+    except OmegaConfBaseException as exc:  # pragma: no cover - yaml errors
+        raise ParamsError(f"{params_path}: {exc}") from exc
+    layers += [_parse_override(o) for o in overrides]
+    return params_from_layers(layers)
+
+
+def params_from_layers(layers: Sequence[Any]) -> Params:
+    """Merge config layers (dicts or DictConfigs) onto the schema and validate."""
+    schema = OmegaConf.structured(Params)
+    try:
+        raw = OmegaConf.merge(*[OmegaConf.create(l) if isinstance(l, dict) else l for l in layers])
+        for name, c in (raw.get("classes") or {}).items():
+            if c is None or "material" not in c:
+                raise ParamsError(f"classes.{name}.material: the class has no material constants")
+        merged = OmegaConf.merge(schema, *layers)
+        params: Params = OmegaConf.to_object(merged)  # type: ignore[assignment]
+    except OmegaConfBaseException as exc:
+        key = getattr(exc, "full_key", None) or "params"
+        msg = str(exc).splitlines()[0]
+        raise ParamsError(f"{key}: {msg}") from exc
+    _walk(params, "")
+    _check_rules(params)
+    return params
+
+
+def to_dict(obj: Any) -> Any:
+    """A plain-dict copy of a params (sub)tree, for metadata and JSON."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {k: to_dict(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [to_dict(v) for v in obj]
+    return obj
+
+
+def write_profiled_params(root: Path | str, profiles: Sequence[str], dest: Path | str) -> Params:
+    """Validate ``root/params.yaml`` + profiles and write the merged YAML to ``dest``."""
+    root = Path(root)
+    params = load_params(root, profiles=profiles)
+    layers = [OmegaConf.load(root / PARAMS_FILE)] + [OmegaConf.load(f) for f in _profile_files(root, profiles)]
+    merged = OmegaConf.merge(*layers)
+    Path(dest).write_text(OmegaConf.to_yaml(merged))
+    return params
