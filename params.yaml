@@ -175,8 +175,9 @@ train:
   max_train_samples: 0
 
 evaluate:
-  max_horizon: 15
-  test_horizon: 5
+  max_horizon: 15            # MSE vs horizon on validation, 1..15 blocks (0.75 s), per block
+  test_horizon: 5            # test MSE over H = 5 blocks, seen / unseen / total
+  batch_size: 256            # windows per inference batch
 
 mpc:
   planner: shooting          # shooting (the paper's) | cem | mppi
@@ -204,3 +205,6 @@ mpc:
     fz: [0.0, 20.0]
     warm_start: true
     noise_std: [5.0, 5.0]
+
+report:
+  sawing_classes: [cake, eggplant]   # Fig. 4: a soft and a stiff class

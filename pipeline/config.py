@@ -211,8 +211,16 @@ class TrainConfig:
 # --------------------------------------------------------------------------- evaluate
 @dataclass
 class EvaluateConfig:
-    max_horizon: int = _f(15, ge=1)
-    test_horizon: int = _f(5, ge=1)
+    max_horizon: int = _f(15, ge=1)  # blocks of the MSE-vs-horizon curve (validation split)
+    test_horizon: int = _f(5, ge=1)  # H of the test-split MSE (seen / unseen / total)
+    batch_size: int = _f(256, ge=1)  # windows per inference batch
+
+
+# --------------------------------------------------------------------------- report
+@dataclass
+class ReportConfig:
+    # the paper's Fig. 4: sawing trajectories on a soft and a stiff class (names in classes)
+    sawing_classes: List[str] = _f(factory=lambda: ["cake", "eggplant"])
 
 
 # --------------------------------------------------------------------------- mpc
@@ -268,6 +276,7 @@ class Params:
     train: TrainConfig = field(default_factory=TrainConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
     mpc: MpcConfig = field(default_factory=MpcConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
 
 
 # --------------------------------------------------------------------------- loading

@@ -1,0 +1,83 @@
+"""The paper's MPC cost (Appendix), the one implementation used by every planner and by
+the closed-loop report's mean cost.
+
+For a horizon of ``H`` blocks of ``M`` steps, per candidate::
+
+    C = c_cut Σ_k (p^z_k - p_table)^2
+      + c_saw Σ_k max(0, |p^y_k - p_center| - d + ε)^2
+      + c_v   Σ_k ||v_k||^2
+
+``p_k`` are the absolute knife-edge positions of block ``k`` and ``v_k`` the reference
+force (Y, Z) commanded over that block.  A block has M positions: the position terms of
+block ``k`` are the **mean over its M steps**, so the sums run over blocks as in the paper
+and the weights do not change meaning with M.  Units are SI (m, N); ``docs/mpc.md``
+explains the default weights' scales.
+
+The sawing term is zero while the knife stays inside ``|p_y - p_center| < d - ε`` and
+quadratic beyond: it does not ask for sawing, it bounds it, so the planner saws only when
+the model predicts that lateral motion helps the cut term.
+"""
+
+from __future__ import annotations
+
+from typing import Dict
+
+import torch
+
+from pipeline.config import CostConfig
+
+
+def absolute_positions(dp: torch.Tensor, p_last: torch.Tensor) -> torch.Tensor:
+    """Absolute positions from relative block displacements (the block transform inverted).
+
+    Block ``k``'s displacements are relative to block ``k-1``'s last position, so block
+    ``k``'s positions are ``p_last + Σ_{j<k} Δp_j[-1] + Δp_k``.
+
+    Args:
+        dp: ``K x H x M x 3`` displacements in metres (denormalised).
+        p_last: ``3`` or ``K x 3``, the last measured absolute position (metres).
+
+    Returns:
+        ``K x H x M x 3`` absolute positions.
+    """
+    if dp.dim() != 4 or dp.shape[-1] != 3:
+        raise ValueError(f"absolute_positions: dp must be K x H x M x 3, got {tuple(dp.shape)}")
+    offsets = torch.cumsum(dp[:, :, -1], dim=1) - dp[:, :, -1]  # K x H x 3: Σ_{j<k} Δp_j[-1]
+    base = p_last.reshape(-1, 1, 3).to(dp.dtype) + offsets  # K x H x 3
+    return base.unsqueeze(2) + dp
+
+
+def cost_terms(
+    p: torch.Tensor, f_r: torch.Tensor, p_table: float, p_center: float, cfg: CostConfig
+) -> Dict[str, torch.Tensor]:
+    """The three weighted terms of the Appendix cost, each ``K``.
+
+    Args:
+        p: ``K x H x M x 3`` absolute knife-edge positions (m).
+        f_r: ``K x H x 2`` reference force (Y, Z) per block (N), the decision ``v``.
+        p_table: height of the board surface (m), the cut term's target.
+        p_center: the sawing centre on Y (m).
+        cfg: weights ``c_cut, c_saw, c_v`` and the sawing band ``d, eps``.
+
+    Returns:
+        ``{"cut": K, "saw": K, "effort": K}``.
+    """
+    if p.dim() != 4 or p.shape[-1] != 3:
+        raise ValueError(f"cost: positions must be K x H x M x 3, got {tuple(p.shape)}")
+    if f_r.dim() != 3 or f_r.shape[-1] != 2 or f_r.shape[:2] != p.shape[:2]:
+        raise ValueError(
+            f"cost: f_r must be K x H x 2 matching positions {tuple(p.shape[:2])}, got {tuple(f_r.shape)}"
+        )
+    cut = (p[..., 2] - p_table).square().mean(dim=2).sum(dim=1)
+    excess = torch.clamp((p[..., 1] - p_center).abs() - cfg.d + cfg.eps, min=0.0)
+    saw = excess.square().mean(dim=2).sum(dim=1)
+    effort = f_r.square().sum(dim=(1, 2))
+    return {"cut": cfg.c_cut * cut, "saw": cfg.c_saw * saw, "effort": cfg.c_v * effort}
+
+
+def cutting_cost(
+    p: torch.Tensor, f_r: torch.Tensor, p_table: float, p_center: float, cfg: CostConfig
+) -> torch.Tensor:
+    """The Appendix cost per candidate: ``K x H x M x 3`` positions, ``K x H x 2`` forces -> ``K``."""
+    terms = cost_terms(p, f_r, p_table, p_center, cfg)
+    return terms["cut"] + terms["saw"] + terms["effort"]

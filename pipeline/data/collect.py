@@ -1,0 +1,145 @@
+"""Data collection: the paper's mix of tracking-controller trials for one object class.
+
+Per class (``classes.<name>.trials``): ``train`` and ``val`` trials whose gains are, in the
+proportions of ``collect.gain_mix``, tuned for the object (the class gains jittered per
+trial by ``gains.object_jitter``), for the class (``gains.cls``) or general
+(``collect.general_gains``); and ``test_repetitions`` x ``collect.test_ka`` test trials
+with the class gains at each Ka.  Every trial has its own seed (noise, size) derived from
+``collect.seed``, the class name and the trial's index, so one class's trials do not
+depend on any other class and two runs give identical arrays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline.config import GainSet, Params, to_dict
+from pipeline.data.trial import save_trial
+
+GAIN_SOURCES = ("object", "class", "general")
+
+
+def stable_seed(*parts: object) -> int:
+    """A 31-bit seed from its parts, identical across processes and Python versions."""
+    digest = hashlib.sha256(":".join(str(p) for p in parts).encode()).hexdigest()
+    return int(digest[:8], 16) & 0x7FFFFFFF
+
+
+@dataclass
+class TrialSpec:
+    trial_id: str
+    class_name: str
+    split: str  # train | val | test
+    gain_source: str  # object | class | general
+    gains: GainSet
+    seed: int
+
+
+def allocate(n: int, fractions: Dict[str, float]) -> List[str]:
+    """``n`` gain sources in the proportions ``fractions`` (largest remainder), interleaved
+    so that a small split still mixes sources."""
+    keys = [k for k in GAIN_SOURCES if k in fractions]
+    exact = {k: n * fractions[k] for k in keys}
+    counts = {k: int(np.floor(v)) for k, v in exact.items()}
+    for k in sorted(keys, key=lambda k: (exact[k] - counts[k], -keys.index(k)), reverse=True):
+        if sum(counts.values()) >= n:
+            break
+        counts[k] += 1
+    order: List[str] = []
+    left = dict(counts)
+    while len(order) < n:
+        for k in keys:
+            if left[k]:
+                order.append(k)
+                left[k] -= 1
+    return order
+
+
+def _jitter(gains: GainSet, spread: float, rng: np.random.Generator) -> GainSet:
+    """Object-tuned gains: each class gain scaled by a factor in [1 - spread, 1 + spread]."""
+
+    def scale(v: float) -> float:
+        return float(v * (1.0 + spread * rng.uniform(-1.0, 1.0)))
+
+    return GainSet(
+        kp=[scale(v) for v in gains.kp],
+        ka=[scale(v) for v in gains.ka],
+        descent_rate=scale(gains.descent_rate),
+        saw_amplitude=scale(gains.saw_amplitude),
+        saw_frequency=scale(gains.saw_frequency),
+    )
+
+
+def plan_class_trials(params: Params, class_name: str) -> List[TrialSpec]:
+    """The trials of one class, in a fixed order."""
+    if class_name not in params.classes:
+        raise KeyError(f"classes.{class_name}: no such class (known: {', '.join(params.classes)})")
+    cls = params.classes[class_name]
+    base = params.collect.seed
+    specs: List[TrialSpec] = []
+    for split in ("train", "val"):
+        n = getattr(cls.trials, split)
+        for i, source in enumerate(allocate(n, params.collect.gain_mix)):
+            seed = stable_seed(base, class_name, split, i)
+            rng = np.random.default_rng(seed)
+            if source == "object":
+                gains = _jitter(cls.gains.cls, cls.gains.object_jitter, rng)
+            elif source == "class":
+                gains = dataclasses.replace(cls.gains.cls)
+            else:
+                gains = dataclasses.replace(params.collect.general_gains)
+            specs.append(TrialSpec(f"{split}_{i:03d}", class_name, split, source, gains, seed))
+    for rep in range(cls.trials.test_repetitions):
+        for j, ka in enumerate(params.collect.test_ka):
+            seed = stable_seed(base, class_name, "test", rep, j)
+            gains = dataclasses.replace(cls.gains.cls, ka=[float(ka)] * 3)
+            specs.append(TrialSpec(f"test_r{rep}_ka{j}", class_name, "test", "class", gains, seed))
+    return specs
+
+
+def collect_class(params: Params, class_name: str, out_dir: Path | str, progress: bool = True) -> List[Path]:
+    """Run and write every trial of ``class_name`` into ``out_dir`` (one ``.npz`` each,
+    written atomically) plus ``index.json`` (one line of metadata per trial)."""
+    from pipeline.sim.env import CuttingEnv  # pybullet only where trials are run
+    from pipeline.sim.tracking import run_tracking_trial, sample_size
+
+    specs = plan_class_trials(params, class_name)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cls = params.classes[class_name]
+    env = CuttingEnv(params.sim, gui=params.sim.gui)
+    paths: List[Path] = []
+    index = []
+    try:
+        bar = tqdm(specs, desc=f"collect {class_name}", unit="trial", disable=not progress)
+        for spec in bar:
+            size = sample_size(cls, np.random.default_rng(spec.seed + 1))
+            trial = run_tracking_trial(
+                params, class_name, spec.gains, size, spec.seed,
+                saw=spec.gains.saw_frequency > 0, env=env,
+            )
+            trial.meta.update(
+                trial_id=spec.trial_id, split=spec.split, role=cls.split,
+                gain_source=spec.gain_source, gains=to_dict(spec.gains), seed=spec.seed,
+                size=size, source="sim",
+            )
+            trial.meta["class"] = class_name
+            paths.append(save_trial(trial, out_dir / f"{spec.trial_id}.npz"))
+            index.append({k: trial.meta.get(k) for k in (
+                "trial_id", "split", "gain_source", "outcome", "time_to_board_s", "seed")})
+            bar.set_postfix(outcome=trial.meta.get("outcome"))
+    finally:
+        env.close()
+    tmp = out_dir / ".index.json.tmp"
+    tmp.write_text(json.dumps(index, indent=1))
+    os.replace(tmp, out_dir / "index.json")
+    return paths

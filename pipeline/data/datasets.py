@@ -1,0 +1,127 @@
+"""Training windows over the preprocessed blocks (``data/blocks/<split>.npz``).
+
+A window is ``L + H`` consecutive blocks inside one trial: ``L`` history blocks and ``H``
+future blocks.  Window starts are precomputed from ``trial_start``, and a batch of windows
+is gathered with one fancy index, so a DataLoader with a batch sampler (and
+:func:`identity_collate`) reads a whole batch without a Python loop over samples.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from pipeline.data.blocks import N_FEATURES
+
+REQUIRED_KEYS = ("blocks", "trial_start", "trial_class")
+
+Window = Tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+class BlocksFormatError(ValueError):
+    """A blocks file is missing or malformed; the message names the file."""
+
+
+def window_starts(trial_start: np.ndarray, length: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Start block of every window of ``length`` blocks inside one trial, and its trial.
+
+    ``trial_start``: ``(NT+1,)`` offsets.  Returns ``(starts (NW,), trial (NW,))`` int64.
+    """
+    n = np.diff(trial_start)
+    counts = np.maximum(n - length + 1, 0)
+    trial = np.repeat(np.arange(len(n)), counts)
+    # position inside the trial: 0..count-1, without a loop over trials
+    offset = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    return (trial_start[:-1][trial] + offset).astype(np.int64), trial.astype(np.int64)
+
+
+class BlockWindows(Dataset):
+    """Every ``history + horizon`` block window of one split.
+
+    Item ``i``: ``(history L x M x 9, future H x M x 9, class index)`` float32/int64.
+    ``dataset[[i, j, ...]]`` (or ``__getitems__``) returns the batch
+    ``(B x L x M x 9, B x H x M x 9, B)`` in one gather.
+
+    Args:
+        npz_path: a ``{train,val,test}.npz`` written by ``preprocess``.
+        history, horizon: ``L`` and ``H`` in blocks.
+        max_samples: keep at most this many windows, evenly spaced over the split
+            (deterministic; 0 = all).
+        classes: the class names whose index is returned (default: the sorted classes
+            of this file); pass the training classes to get comparable indices.
+    """
+
+    def __init__(
+        self,
+        npz_path: Path | str,
+        history: int,
+        horizon: int,
+        max_samples: int = 0,
+        classes: Optional[Sequence[str]] = None,
+    ) -> None:
+        path = Path(npz_path)
+        if history < 1 or horizon < 1:
+            raise ValueError(f"BlockWindows: history and horizon must be >= 1, got {history}, {horizon}")
+        if max_samples < 0:
+            raise ValueError(f"BlockWindows: max_samples must be >= 0, got {max_samples}")
+        if not path.exists():
+            raise BlocksFormatError(f"{path}: no blocks file (run the preprocess stage)")
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in REQUIRED_KEYS if k not in z.files]
+            if missing:
+                raise BlocksFormatError(f"{path}: missing {', '.join(missing)}")
+            blocks, trial_start, trial_class = z["blocks"], z["trial_start"].astype(np.int64), z["trial_class"]
+        if blocks.ndim != 3 or blocks.shape[-1] != N_FEATURES:
+            raise BlocksFormatError(f"{path}: blocks must be (NB, M, 9), got {blocks.shape}")
+        if (trial_start.ndim != 1 or len(trial_start) != len(trial_class) + 1 or trial_start[0] != 0
+                or trial_start[-1] != len(blocks) or np.any(np.diff(trial_start) < 0)):
+            raise BlocksFormatError(
+                f"{path}: trial_start must be non-decreasing offsets 0..{len(blocks)} with one more "
+                f"entry than trial_class ({len(trial_class)})"
+            )
+        self.path = path
+        self.history, self.horizon = history, horizon
+        self.block_size = blocks.shape[1]
+        self.classes: List[str] = sorted(set(trial_class.tolist())) if classes is None else list(classes)
+        index = {c: i for i, c in enumerate(self.classes)}
+        unknown = sorted(set(trial_class.tolist()) - set(index))
+        if unknown:
+            raise BlocksFormatError(f"{path}: classes {unknown} not in the given class list {self.classes}")
+        starts, trial = window_starts(trial_start, history + horizon)
+        if max_samples and len(starts) > max_samples:
+            keep = np.linspace(0, len(starts) - 1, max_samples).round().astype(np.int64)
+            starts, trial = starts[keep], trial[keep]
+        trial_index = np.array([index[c] for c in trial_class.tolist()], dtype=np.int64)
+        self.blocks = torch.from_numpy(np.ascontiguousarray(blocks, dtype=np.float32))
+        self.starts = torch.from_numpy(starts)
+        self.trial = torch.from_numpy(trial)
+        self.class_index = torch.from_numpy(trial_index[trial] if len(trial) else trial)
+        self._offsets = torch.arange(history + horizon)
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def batch(self, idx: torch.Tensor) -> Window:
+        """Windows ``idx (B,)`` -> ``(B x L x M x 9, B x H x M x 9, B)``."""
+        w = self.blocks[self.starts[idx].unsqueeze(-1) + self._offsets]  # B x (L+H) x M x 9
+        return w[:, : self.history], w[:, self.history :], self.class_index[idx]
+
+    def __getitems__(self, indices: Sequence[int]) -> Window:
+        return self.batch(torch.as_tensor(indices, dtype=torch.int64))
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, (list, tuple, np.ndarray, torch.Tensor)):
+            return self.__getitems__(i)
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"window {i} out of range ({len(self)} windows)")
+        h, f, c = self.batch(torch.tensor([i]))
+        return h[0], f[0], c[0]
+
+
+def identity_collate(batch: Window) -> Window:
+    """The DataLoader ``collate_fn`` for :class:`BlockWindows`: batches come ready."""
+    return batch

@@ -1,0 +1,84 @@
+"""The report's figures (matplotlib Agg), drawn only from arrays read from the run's files.
+
+PNG output is reproducible: no timestamp or software metadata, fixed size and dpi, so the
+same inputs give byte-identical files.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+DPI = 120
+# no "Software" (matplotlib version) chunk: the image depends on the data only
+PNG_METADATA = {"Software": None}
+
+
+@dataclass
+class Curve:
+    """One model's MSE against the horizon: ``horizon_s (H,)``, ``mse (H,)`` mm^2, optional
+    ``std (H,)`` over seeds."""
+
+    label: str
+    horizon_s: np.ndarray
+    mse: np.ndarray
+    std: Optional[np.ndarray] = None
+    dashed: bool = False  # baselines
+
+
+@dataclass
+class Trajectory:
+    """One closed-loop trial of one model: ``t (N,)`` s, ``p_y (N,)`` and ``p_z (N,)`` m."""
+
+    label: str
+    t: np.ndarray
+    p_y: np.ndarray
+    p_z: np.ndarray
+
+
+def _save(fig: plt.Figure, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI, metadata=PNG_METADATA)
+    plt.close(fig)
+
+
+def mse_vs_horizon(curves: Sequence[Curve], path: Path | str, unit: str = "mm$^2$") -> None:
+    """The paper's Fig. 3: per-block MSE of the relative displacements against the horizon,
+    one line per model (band: ± std over seeds), baselines dashed."""
+    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    for c in curves:
+        style = "--" if c.dashed else "-"
+        (line,) = ax.plot(c.horizon_s, c.mse, style, marker="o", markersize=3, label=c.label)
+        if c.std is not None and np.any(c.std > 0):
+            ax.fill_between(c.horizon_s, c.mse - c.std, c.mse + c.std, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("prediction horizon (s)")
+    ax.set_ylabel(f"MSE of relative displacements ({unit})")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    _save(fig, Path(path))
+
+
+def sawing_trajectories(class_name: str, trajectories: Sequence[Trajectory], path: Path | str) -> None:
+    """The paper's Fig. 4: p_y (sawing, relative to the sawing centre) and p_z (height above
+    the board) against time for one class, one line per model."""
+    fig, (ax_y, ax_z) = plt.subplots(2, 1, figsize=(6.0, 5.0), sharex=True)
+    for tr in trajectories:
+        ax_y.plot(tr.t, tr.p_y * 1e3, label=tr.label, linewidth=1.0)
+        ax_z.plot(tr.t, tr.p_z * 1e3, label=tr.label, linewidth=1.0)
+    ax_y.set_ylabel("$p_y$ (mm)")
+    ax_z.set_ylabel("$p_z$ above board (mm)")
+    ax_z.set_xlabel("time (s)")
+    ax_y.set_title(f"{class_name}: closed-loop trajectories")
+    for ax in (ax_y, ax_z):
+        ax.grid(True, alpha=0.3)
+    ax_y.legend(fontsize="small")
+    fig.tight_layout()
+    _save(fig, Path(path))

@@ -1,0 +1,345 @@
+"""Open-loop prediction error of a dynamics model against the horizon (the paper's Fig. 3
+and Table II), and the constant-velocity baseline every learned model must beat.
+
+A *predictor* has the call signature of :func:`pipeline.models.rollout.rollout` with the
+model bound: ``predictor(history, future_f_r) -> dp_hat`` with ``history`` ``B x L x M x 9``
+normalised blocks, ``future_f_r`` ``B x H x M x 3`` normalised reference forces and
+``dp_hat`` ``B x H x M x 3`` normalised predicted displacements.  A learned model is
+``functools.partial(rollout, model)``; :func:`const_velocity` is the baseline.  One
+evaluation function serves both.
+
+Error definition (stated in every metrics file under ``definition``):
+
+* The error is computed on the *relative displacements* of the blocks (the model's target),
+  denormalised with the training :class:`~pipeline.data.normalise.Normalizer` and expressed
+  in mm^2.
+* ``MSE(h)`` is **per block**, not cumulative: the mean over windows and the M x 3 entries of
+  the h-th predicted block of a recursive rollout of ``max_horizon`` blocks.  All horizons use
+  the same windows (those with ``L + max_horizon`` blocks inside one trial), so the curve is
+  comparable across h.
+* The test MSE at ``H`` is the mean over windows of ``L + H`` blocks, the H predicted blocks
+  and their M x 3 entries; *seen* / *unseen* group the windows by the trial's ``trial_role``,
+  *total* pools all windows (it is not the mean of the two group means).
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from pipeline.config import Params
+from pipeline.data.blocks import FEATURES
+from pipeline.data.datasets import BlockWindows
+from pipeline.data.normalise import Normalizer
+from pipeline.models.io import list_seeds, load_model
+from pipeline.models.rollout import rollout  # the one multi-step prediction
+
+# m^2 -> mm^2
+MM2_PER_M2 = 1.0e6
+UNIT = "mm^2"
+BASELINES = ("const_velocity",)
+ROLES = ("seen", "unseen")
+SPLIT_ARRAYS = ("blocks", "trial_start", "trial_id", "trial_class", "trial_role")
+DEFINITION = (
+    "MSE of the denormalised relative displacements (mm^2). val_mse_by_horizon_mm2[h-1]: per "
+    "block, mean over windows and the M x 3 entries of the h-th predicted block of a recursive "
+    "rollout of max_horizon blocks (same windows for every h). test_mse_h{H}_mm2: mean over "
+    "windows of L+H blocks, the H predicted blocks and their M x 3 entries; total pools all windows."
+)
+
+Predictor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+class EvaluationError(ValueError):
+    """An input of the evaluation is missing or unusable; the message names the file."""
+
+
+# --------------------------------------------------------------------------- predictors
+def const_velocity(history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
+    """Constant-velocity extrapolation: every future block repeats the displacements of the
+    last history block (the knife keeps moving as it just did, whatever the reference force).
+
+    history ``B x L x M x 9`` and future_f_r ``B x H x M x 3`` (normalised) ->
+    ``B x H x M x 3`` normalised displacements.  Repeating in normalised units equals
+    repeating in physical units: the normalisation is affine per feature.
+    """
+    last_dp = history[:, -1:, :, FEATURES["dp"]]  # B x 1 x M x 3
+    horizon = future_f_r.shape[1]
+    return last_dp.expand(-1, horizon, -1, -1).clone()
+
+
+def model_predictor(model: torch.nn.Module) -> Predictor:
+    """The learned model as a predictor: the shared rollout with ``model`` bound."""
+    model.eval()
+    return functools.partial(rollout, model)
+
+
+# --------------------------------------------------------------------------- split files
+def check_split(path: Path | str) -> Path:
+    """Fail early, naming the file, if a ``data/blocks/<split>.npz`` is missing or malformed."""
+    path = Path(path)
+    if not path.exists():
+        raise EvaluationError(f"{path}: block split file not found (run the preprocess stage)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in SPLIT_ARRAYS if k not in z.files]
+            shape = z["blocks"].shape if "blocks" in z.files else None
+    except Exception as exc:  # zip / npz errors
+        raise EvaluationError(f"{path}: not a readable block split ({exc})") from exc
+    if missing:
+        raise EvaluationError(f"{path}: missing arrays {missing}")
+    if shape is None or len(shape) != 3 or shape[2] != 9:
+        raise EvaluationError(f"{path}: 'blocks' has shape {shape}, expected (NB, M, 9)")
+    return path
+
+
+def _trial_roles(split_npz: Path | str) -> np.ndarray:
+    """``trial_role (NT,)`` of a split as strings."""
+    with np.load(split_npz, allow_pickle=False) as z:
+        return z["trial_role"].astype(str)
+
+
+# --------------------------------------------------------------------------- the error
+def window_errors(
+    predictor: Predictor,
+    windows: BlockWindows,
+    normalizer: Normalizer,
+    batch_size: int,
+) -> np.ndarray:
+    """Squared error of every window and predicted block, summed over its M x 3 entries.
+
+    Each batch of windows (:class:`pipeline.data.datasets.BlockWindows`) gives the predictor
+    the ``B x L x M x 9`` history and the future ``B x H x M x 3`` reference forces; its
+    ``B x H x M x 3`` prediction is compared with the true displacements after
+    denormalisation.  Returns ``(NW, H)`` float64 in mm^2.
+    """
+    # denormalising a difference only scales it: (a*s + m) - (b*s + m) = (a - b)*s
+    scale = torch.as_tensor(normalizer.std[FEATURES["dp"]], dtype=torch.float64)
+    out = np.empty((len(windows), windows.horizon), dtype=np.float64)
+    with torch.inference_mode():
+        for start in range(0, len(windows), batch_size):
+            idx = torch.arange(start, min(start + batch_size, len(windows)))
+            hist, future, _ = windows.batch(idx)
+            true_dp = future[..., FEATURES["dp"]]
+            pred = predictor(hist, future[..., FEATURES["f_r"]])
+            if pred.shape != true_dp.shape:
+                raise EvaluationError(
+                    f"predictor returned shape {tuple(pred.shape)}, expected {tuple(true_dp.shape)} (B x H x M x 3)"
+                )
+            err = (pred.double() - true_dp.double()) * scale
+            out[start:start + len(idx)] = (err.square() * MM2_PER_M2).sum(dim=(2, 3)).numpy()
+    return out
+
+
+def _windows(split_npz: Path | str, history: int, horizon: int) -> BlockWindows:
+    windows = BlockWindows(split_npz, history=history, horizon=horizon)
+    if len(windows) == 0:
+        raise EvaluationError(
+            f"{split_npz}: no trial has {history} + {horizon} blocks (history + horizon); "
+            "lower evaluate.max_horizon / evaluate.test_horizon or collect longer trials"
+        )
+    return windows
+
+
+def horizon_mse(
+    predictor: Predictor,
+    split_npz: Path | str,
+    normalizer: Normalizer,
+    history: int,
+    max_horizon: int,
+    batch_size: int,
+) -> np.ndarray:
+    """(max_horizon,) per-block MSE in mm^2 of a recursive rollout of ``max_horizon`` blocks
+    over every window of the split (entry h-1 is the error of the h-th predicted block)."""
+    windows = _windows(split_npz, history, max_horizon)
+    errors = window_errors(predictor, windows, normalizer, batch_size)  # NW x H
+    return errors.mean(axis=0) / (windows.block_size * 3)
+
+
+def test_mse(
+    predictor: Predictor,
+    split_npz: Path | str,
+    normalizer: Normalizer,
+    history: int,
+    horizon: int,
+    batch_size: int,
+) -> Dict[str, Optional[float]]:
+    """Mean MSE (mm^2) over the ``horizon`` predicted blocks on the split, for the windows of
+    seen-class trials, unseen-class trials and all of them (pooled): ``{seen, unseen, total}``.
+    A role without a window (no trial, or none long enough) is ``None``."""
+    windows = _windows(split_npz, history, horizon)
+    roles = _trial_roles(split_npz)[windows.trial.numpy()]  # (NW,) role of each window
+    errors = window_errors(predictor, windows, normalizer, batch_size)  # NW x H
+    per_window = errors.mean(axis=1) / (windows.block_size * 3)  # every window has H x M x 3 entries
+    out: Dict[str, Optional[float]] = {}
+    for role in ROLES:
+        mask = roles == role
+        out[role] = float(per_window[mask].mean()) if mask.any() else None
+    out["total"] = float(per_window.mean())
+    return out
+
+
+test_mse.__test__ = False  # type: ignore[attr-defined]  # not a pytest test despite its name
+
+
+# --------------------------------------------------------------------------- one variant
+def _seed_dirs(params: Params, name: str, models_dir: Path) -> Dict[int, Path]:
+    """``{seed: models/<name>/seed<s>}`` for every seed in ``train.seeds``; fails naming the
+    missing directory before any evaluation runs."""
+    model_dir = models_dir / name
+    found = set(int(s) for s in list_seeds(model_dir))
+    missing = [s for s in params.train.seeds if int(s) not in found]
+    if missing:
+        raise EvaluationError(
+            f"{model_dir}: no trained model for train.seeds {missing} (found seeds {sorted(found)}); "
+            "run the train stage"
+        )
+    return {int(s): model_dir / f"seed{int(s)}" for s in params.train.seeds}
+
+
+def _mean_std(values: Sequence[Optional[float]]) -> tuple[Optional[float], Optional[float]]:
+    """Mean and sample std (ddof=1) over seeds; None where a value is missing."""
+    if any(v is None for v in values):
+        return None, None
+    arr = np.asarray(values, dtype=np.float64)
+    std = float(arr.std(ddof=1)) if arr.size > 1 else 0.0
+    return float(arr.mean()), std
+
+
+def _round(x: Optional[float]) -> Optional[float]:
+    # 10 significant digits: stable JSON across platforms, far below any real difference
+    return None if x is None or not math.isfinite(x) else float(f"{x:.10g}")
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w", newline="") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def summarise(
+    per_seed_horizon: Dict[int, np.ndarray],
+    per_seed_test: Dict[int, Dict[str, Optional[float]]],
+    test_horizon: int,
+    block_s: float,
+) -> tuple[dict, List[dict]]:
+    """Metrics dict and CSV rows from the per-seed results (mean and std over seeds when there
+    are several; per-seed values are kept)."""
+    seeds = sorted(per_seed_horizon)
+    several = len(seeds) > 1
+    curves = np.stack([per_seed_horizon[s] for s in seeds])  # S x max_horizon
+    mean_curve = curves.mean(axis=0)
+    std_curve = curves.std(axis=0, ddof=1) if several else np.zeros_like(mean_curve)
+    key = f"test_mse_h{test_horizon}_mm2"
+    test_mean: Dict[str, Optional[float]] = {}
+    test_std: Dict[str, Optional[float]] = {}
+    for part in ROLES + ("total",):
+        m, s = _mean_std([per_seed_test[seed][part] for seed in seeds])
+        test_mean[part], test_std[part] = _round(m), _round(s)
+    metrics: dict = {
+        key: test_mean,
+        "val_mse_by_horizon_mm2": [_round(v) for v in mean_curve],
+        # the same curve keyed by horizon so `dvc metrics show` lists it (it skips lists)
+        "val_mse_mm2": {f"h{h}": _round(v) for h, v in enumerate(mean_curve, start=1)},
+        "unit": UNIT,
+        "seeds": seeds,
+        "definition": DEFINITION.replace("{H}", str(test_horizon)),
+    }
+    if several:
+        metrics[f"{key}_std"] = test_std
+        metrics["val_mse_by_horizon_mm2_std"] = [_round(v) for v in std_curve]
+        metrics["per_seed"] = {
+            f"seed{s}": {key: {k: _round(v) for k, v in per_seed_test[s].items()},
+                         "val_mse_by_horizon_mm2": [_round(v) for v in per_seed_horizon[s]]}
+            for s in seeds
+        }
+    rows = []
+    for h in range(1, len(mean_curve) + 1):
+        row = {"horizon": h, "horizon_s": _round(h * block_s), "mse_mm2": _round(mean_curve[h - 1])}
+        if several:
+            row["mse_mm2_std"] = _round(std_curve[h - 1])
+            for s in seeds:
+                row[f"mse_mm2_seed{s}"] = _round(float(per_seed_horizon[s][h - 1]))
+        rows.append(row)
+    return metrics, rows
+
+
+def _csv_text(rows: List[dict]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def evaluate_variant(
+    params: Params,
+    name: str,
+    blocks_dir: Path | str,
+    models_dir: Path | str,
+    out_metrics: Path | str,
+    out_plot: Path | str,
+) -> dict:
+    """Evaluate model variant ``name`` (every seed of ``train.seeds``) or the baseline
+    ``const_velocity``: the per-block validation MSE curve to ``evaluate.max_horizon`` and the
+    test MSE at ``evaluate.test_horizon`` (seen / unseen / total).  Writes the metrics JSON and
+    the MSE-vs-horizon CSV; returns the metrics dict."""
+    blocks_dir, models_dir = Path(blocks_dir), Path(models_dir)
+    ev = params.evaluate
+    history = params.preprocess.history_blocks
+    if name not in BASELINES and name not in params.models:
+        raise EvaluationError(
+            f"models.{name}: no such model variant (configured: {sorted(params.models)}; "
+            f"baselines: {list(BASELINES)})"
+        )
+    stats = blocks_dir / "stats.json"
+    if not stats.exists():
+        raise EvaluationError(f"{stats}: normaliser statistics not found (run the preprocess stage)")
+    val_npz, test_npz = check_split(blocks_dir / "val.npz"), check_split(blocks_dir / "test.npz")
+    normalizer = Normalizer.load(stats)
+    with np.load(val_npz, allow_pickle=False) as z:
+        block_size = int(z["blocks"].shape[1])
+    if block_size != params.preprocess.block_size:
+        raise EvaluationError(
+            f"{val_npz}: blocks of {block_size} steps but preprocess.block_size is "
+            f"{params.preprocess.block_size}; re-run the preprocess stage"
+        )
+    block_s = block_size / params.sim.control_hz
+
+    if name in BASELINES:
+        predictors: Dict[int, Predictor] = {-1: const_velocity}
+    else:
+        predictors = {}
+        for seed, d in _seed_dirs(params, name, models_dir).items():
+            model, info = load_model(d)
+            if int(info["history_blocks"]) != history or int(info["M"]) != block_size:
+                raise EvaluationError(
+                    f"{d}: model trained with L={info['history_blocks']}, M={info['M']} but the data / "
+                    f"params have L={history}, M={block_size}; re-run the train stage"
+                )
+            predictors[seed] = model_predictor(model)
+
+    per_seed_horizon: Dict[int, np.ndarray] = {}
+    per_seed_test: Dict[int, Dict[str, Optional[float]]] = {}
+    for seed, predictor in predictors.items():
+        per_seed_horizon[seed] = horizon_mse(predictor, val_npz, normalizer, history, ev.max_horizon, ev.batch_size)
+        per_seed_test[seed] = test_mse(predictor, test_npz, normalizer, history, ev.test_horizon, ev.batch_size)
+
+    metrics, rows = summarise(per_seed_horizon, per_seed_test, ev.test_horizon, block_s)
+    if name in BASELINES:
+        metrics["seeds"] = []  # deterministic: no training seed
+    _write_atomic(Path(out_metrics), json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    _write_atomic(Path(out_plot), _csv_text(rows))
+    return metrics

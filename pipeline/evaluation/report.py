@@ -1,0 +1,427 @@
+"""``reports/``: the paper's tables and figures, written from this run's metrics and plots.
+
+Inputs (all relative to the project root; any that is missing is reported as "not run",
+never filled in):
+
+* ``metrics/evaluate/<name>.json`` + ``plots/evaluate/<name>.csv`` for every model of
+  ``params.models`` and the ``const_velocity`` baseline (Table II, Fig. 3);
+* ``metrics/embedding.json`` + ``plots/embedding.png`` (Fig. 2);
+* ``metrics/mpc/<name>.json`` + ``plots/mpc/<name>/trajectories.csv`` for every model and the
+  ``tracking`` baseline (Table I, Fig. 4);
+* ``data/blocks/meta.json`` (data sizes).
+
+Outputs: ``reports/report.md``, ``reports/mse_vs_horizon.png``, ``reports/embedding.png``,
+``reports/sawing_<class>.png`` for each of ``report.sawing_classes``.  The report holds no
+time stamp: the same inputs give byte-identical files.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+import shutil
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Optional, Sequence
+
+import numpy as np
+
+from pipeline.config import Params, ParamsError
+from pipeline.evaluation import figures
+
+NOT_RUN = "not run"
+MISSING_VALUE = "n/a"  # the file exists but holds no value (e.g. no unseen trials)
+EVAL_BASELINE = ("const_velocity", "Constant velocity (baseline)")
+MPC_BASELINE = ("tracking", "Tracking controller (baseline)")
+PACKAGES = ("torch", "lightning", "pybullet", "dvc", "optuna")
+MPC_METRICS = (
+    ("success_rate", "Success rate (0-1)"),
+    ("mean_cost", "Mean cost"),
+    ("time_to_cut_s", "Time to cut (s)"),
+    ("saw_amplitude_mm", "Sawing amplitude (mm)"),
+)
+TRAJECTORY_COLUMNS = ("class", "trial", "t", "p_y", "p_z")
+TEST_KEY = re.compile(r"^test_mse_h(\d+)_mm2$")
+
+
+class ReportError(ValueError):
+    """An input file of the report is malformed; the message names the file."""
+
+
+# --------------------------------------------------------------------------- formatting
+def fmt(x: Any) -> str:
+    """A number with 4 significant digits (the report's one number format)."""
+    if x is None:
+        return MISSING_VALUE
+    if isinstance(x, bool):
+        return str(x).lower()
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    if isinstance(x, (float, np.floating)):
+        return f"{float(x):.4g}"
+    return str(x)
+
+
+def fmt_mean_std(mean: Any, std: Any) -> str:
+    if mean is None:
+        return MISSING_VALUE
+    return fmt(mean) if std is None else f"{fmt(mean)} ± {fmt(std)}"
+
+
+def table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> List[str]:
+    """A markdown table as lines."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return lines
+
+
+def flatten(d: Any, prefix: str = "") -> Dict[str, Any]:
+    """Nested dict -> ``{dotted.key: value}`` in sorted key order."""
+    out: Dict[str, Any] = {}
+    if isinstance(d, dict):
+        for k in sorted(d, key=str):
+            out.update(flatten(d[k], f"{prefix}{k}."))
+    else:
+        out[prefix[:-1]] = d
+    return out
+
+
+# --------------------------------------------------------------------------- reading
+def read_json(path: Path) -> Optional[dict]:
+    """The JSON object in ``path``, or None if the file does not exist."""
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ReportError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise ReportError(f"{path}: expected a JSON object")
+    return data
+
+
+def read_csv(path: Path, required: Sequence[str]) -> Optional[Dict[str, List[str]]]:
+    """Columns of a CSV file as lists of strings, or None if the file does not exist."""
+    if not path.exists():
+        return None
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in required if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ReportError(f"{path}: missing columns {missing}")
+        rows = list(reader)
+    return {c: [r[c] for r in rows] for c in reader.fieldnames or []}
+
+
+@dataclass
+class Variant:
+    """What the run wrote for one model (or baseline)."""
+
+    name: str
+    label: str
+    evaluate: Optional[dict] = None
+    curve: Optional[Dict[str, List[str]]] = None
+    mpc: Optional[dict] = None
+    trajectories: Optional[Dict[str, List[str]]] = None
+    is_baseline: bool = False
+
+
+@dataclass
+class RunFiles:
+    """Everything the report reads, loaded and checked before anything is written."""
+
+    variants: List[Variant]
+    eval_baseline: Variant
+    mpc_baseline: Variant
+    embedding: Optional[dict]
+    embedding_png: Optional[Path]
+    blocks_meta: Optional[dict]
+    test_horizon: Optional[int] = None
+    warnings: List[str] = field(default_factory=list)
+
+
+def _test_horizon(variants: Sequence[Variant]) -> Optional[int]:
+    """The H of the ``test_mse_h<H>_mm2`` key, which must agree across all evaluate files."""
+    found: Dict[int, List[str]] = {}
+    for v in variants:
+        if v.evaluate is None:
+            continue
+        hs = [int(m.group(1)) for k in v.evaluate if (m := TEST_KEY.match(k))]
+        if len(hs) != 1:
+            raise ReportError(f"metrics/evaluate/{v.name}.json: expected one test_mse_h<H>_mm2 key, got {hs}")
+        found.setdefault(hs[0], []).append(v.name)
+    if len(found) > 1:
+        raise ReportError(f"metrics/evaluate: files disagree on the test horizon: {found}; re-run evaluate")
+    return next(iter(found), None)
+
+
+def load_run(params: Params, root: Path | str) -> RunFiles:
+    """Read every input the report uses (missing files stay None)."""
+    root = Path(root)
+    for c in params.report.sawing_classes:
+        if c not in params.classes:
+            raise ParamsError(f"report.sawing_classes: '{c}' is not a key of classes")
+
+    def variant(name: str, label: str, baseline: bool = False) -> Variant:
+        return Variant(
+            name=name,
+            label=label,
+            evaluate=read_json(root / "metrics" / "evaluate" / f"{name}.json"),
+            curve=read_csv(root / "plots" / "evaluate" / f"{name}.csv", ("horizon", "horizon_s", "mse_mm2")),
+            mpc=read_json(root / "metrics" / "mpc" / f"{name}.json"),
+            trajectories=read_csv(root / "plots" / "mpc" / name / "trajectories.csv", TRAJECTORY_COLUMNS),
+            is_baseline=baseline,
+        )
+
+    variants = [variant(n, m.label or n) for n, m in params.models.items()]
+    eval_baseline = variant(*EVAL_BASELINE, baseline=True)
+    mpc_baseline = variant(*MPC_BASELINE, baseline=True)
+    for v in variants + [mpc_baseline]:
+        if v.mpc is not None and not isinstance(v.mpc.get("overall"), dict):
+            raise ReportError(f"metrics/mpc/{v.name}.json: no 'overall' object")
+    png = root / "plots" / "embedding.png"
+    run = RunFiles(
+        variants=variants,
+        eval_baseline=eval_baseline,
+        mpc_baseline=mpc_baseline,
+        embedding=read_json(root / "metrics" / "embedding.json"),
+        embedding_png=png if png.exists() else None,
+        blocks_meta=read_json(root / "data" / "blocks" / "meta.json"),
+    )
+    run.test_horizon = _test_horizon(variants + [eval_baseline])
+    return run
+
+
+def package_versions() -> Dict[str, str]:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+# --------------------------------------------------------------------------- sections
+def _params_section(params: Params, run: RunFiles, versions: Dict[str, str]) -> List[str]:
+    lines = ["## Run parameters", ""]
+    lines += [f"- `seed`: {params.seed}", f"- `train.seeds`: {list(params.train.seeds)}"]
+    t = params.train
+    lines += [
+        f"- training: horizon H = {t.horizon} blocks, {t.epochs_per_horizon} epochs per curriculum "
+        f"horizon, {t.final_epochs} at the last, batch size {t.batch_size}, "
+        f"max_train_samples {t.max_train_samples or 'all'}",
+        f"- evaluation: MSE vs horizon 1..{params.evaluate.max_horizon} blocks (validation), "
+        f"test H = {params.evaluate.test_horizon} blocks; history L = {params.preprocess.history_blocks} "
+        f"blocks of M = {params.preprocess.block_size} steps",
+        "",
+        "Data (`data/blocks/meta.json`):",
+        "",
+    ]
+    if run.blocks_meta is None:
+        lines += [f"data/blocks/meta.json: {NOT_RUN}"]
+    else:
+        lines += table(["key", "value"], [(k, fmt(v) if not isinstance(v, list) else ", ".join(map(str, v)))
+                                          for k, v in flatten(run.blocks_meta).items()])
+    lines += ["", "Model hyper-parameters (`params.models`):", ""]
+    rows = []
+    for name, m in params.models.items():
+        stages = "; ".join(f"lr {fmt(s.lr)}, wd {fmt(s.weight_decay)}, {s.epochs} ep" for s in m.stages)
+        rows.append((m.label or name, f"`{name}`", m.arch, fmt(m.lr), fmt(m.weight_decay),
+                     fmt(m.gamma) if m.gamma is not None else "-", "yes" if m.curriculum else "no",
+                     stages or "-"))
+    lines += table(["Model", "key", "arch", "lr", "weight decay", "γ", "curriculum", "stages"], rows)
+    lines += ["", "Packages:", ""]
+    lines += table(["package", "version"], sorted(versions.items()))
+    return lines + [""]
+
+
+def _seeds_note(ev: dict) -> str:
+    seeds = ev.get("seeds") or []
+    return f"{len(seeds)}" if seeds else "-"
+
+
+def _prediction_section(run: RunFiles) -> List[str]:
+    h = run.test_horizon
+    lines = ["## Open-loop prediction (Table II)", ""]
+    if h is None:
+        return lines + [f"metrics/evaluate: {NOT_RUN}", ""]
+    key = f"test_mse_h{h}_mm2"
+    lines += [
+        f"Test-split MSE of the relative displacements over H = {h} predicted blocks, in mm^2 "
+        "(mean ± std over seeds where several).",
+        "",
+    ]
+    rows = []
+    for v in run.variants + [run.eval_baseline]:
+        if v.evaluate is None:
+            rows.append((v.label, NOT_RUN, NOT_RUN, NOT_RUN, "-"))
+            continue
+        mean, std = v.evaluate[key], v.evaluate.get(f"{key}_std") or {}
+        rows.append((v.label, *(fmt_mean_std(mean.get(p), std.get(p)) for p in ("seen", "unseen", "total")),
+                     _seeds_note(v.evaluate)))
+    lines += table(["Model", "Seen (mm^2)", "Unseen (mm^2)", "Total (mm^2)", "seeds"], rows)
+    definition = next((v.evaluate["definition"] for v in run.variants + [run.eval_baseline]
+                       if v.evaluate and "definition" in v.evaluate), None)
+    if definition:
+        lines += ["", f"Definition: {definition}"]
+    return lines + [""]
+
+
+def _curve_arrays(v: Variant) -> figures.Curve:
+    c = v.curve
+    assert c is not None
+    std = np.asarray(c["mse_mm2_std"], dtype=float) if "mse_mm2_std" in c else None
+    return figures.Curve(v.label, np.asarray(c["horizon_s"], dtype=float), np.asarray(c["mse_mm2"], dtype=float),
+                         std, dashed=v.is_baseline)
+
+
+def _horizon_section(run: RunFiles, out_dir: Path) -> List[str]:
+    lines = ["## MSE vs horizon (Fig. 3)", ""]
+    with_curves = [v for v in run.variants + [run.eval_baseline] if v.curve is not None]
+    missing = [v.label for v in run.variants + [run.eval_baseline] if v.curve is None]
+    if not with_curves:
+        return lines + [f"plots/evaluate: {NOT_RUN}", ""]
+    curves = [_curve_arrays(v) for v in with_curves]
+    figures.mse_vs_horizon(curves, out_dir / "mse_vs_horizon.png")
+    lines += ["Validation split, per-block MSE of the relative displacements (mm^2) of the h-th "
+              "predicted block.", "", "![MSE vs horizon](mse_vs_horizon.png)", ""]
+    if missing:
+        lines += [f"{NOT_RUN}: {', '.join(missing)}", ""]
+    # the curve's numbers, so the figure can be checked against the table
+    horizons = with_curves[0].curve["horizon"]
+    seconds = with_curves[0].curve["horizon_s"]
+    rows = []
+    for i, (h, s) in enumerate(zip(horizons, seconds)):
+        row = [h, fmt(float(s))]
+        for v, c in zip(with_curves, curves):
+            if i >= len(c.mse):
+                row.append(MISSING_VALUE)
+            else:
+                row.append(fmt_mean_std(float(c.mse[i]), None if c.std is None else float(c.std[i])))
+        rows.append(row)
+    lines += table(["h (blocks)", "t (s)"] + [f"{v.label} (mm^2)" for v in with_curves], rows)
+    return lines + [""]
+
+
+def _embedding_section(run: RunFiles, out_dir: Path) -> List[str]:
+    lines = ["## Embedding of D1 = {p, f_s} and D2 = {p, f_s, f_r} (Fig. 2)", ""]
+    if run.embedding_png is not None:
+        shutil.copyfile(run.embedding_png, out_dir / "embedding.png")
+        lines += ["![t-SNE embedding](embedding.png)", ""]
+    else:
+        lines += [f"plots/embedding.png: {NOT_RUN}", ""]
+    if run.embedding is None:
+        return lines + [f"metrics/embedding.json: {NOT_RUN}", ""]
+    sil = {k: v for k, v in flatten(run.embedding).items() if "silhouette" in k}
+    if not sil:
+        return lines + [f"metrics/embedding.json: no silhouette score ({NOT_RUN})", ""]
+    lines += ["Silhouette score by class (higher = classes better separated):", ""]
+    lines += table(["metric", "value"], [(k, fmt(v)) for k, v in sil.items()])
+    return lines + [""]
+
+
+def _mpc_classes(params: Params, variants: Sequence[Variant]) -> List[str]:
+    present = {c for v in variants if v.mpc for c in (v.mpc.get("classes") or {})}
+    ordered = [c for c in params.classes if c in present]
+    return ordered + sorted(present - set(ordered))
+
+
+def _closed_loop_section(params: Params, run: RunFiles) -> List[str]:
+    lines = ["## Closed loop (Table I)", ""]
+    rows_v = run.variants + [run.mpc_baseline]
+    if all(v.mpc is None for v in rows_v):
+        return lines + [f"metrics/mpc: {NOT_RUN}", ""]
+    classes = _mpc_classes(params, rows_v)
+    lines += ["Overall, per model:", ""]
+    rows = []
+    for v in rows_v:
+        if v.mpc is None:
+            rows.append([v.label] + [NOT_RUN] * (len(MPC_METRICS) + 1))
+            continue
+        o = v.mpc["overall"]
+        rows.append([v.label, fmt(o.get("trials"))] + [fmt(o.get(k)) for k, _ in MPC_METRICS])
+    lines += table(["Model", "trials"] + [t for _, t in MPC_METRICS], rows)
+    for key, title in MPC_METRICS:
+        lines += ["", f"{title}, per class:", ""]
+        rows = []
+        for v in rows_v:
+            if v.mpc is None:
+                rows.append([v.label] + [NOT_RUN] * (len(classes) + 1))
+                continue
+            per = v.mpc.get("classes") or {}
+            cells = [fmt(per[c].get(key)) if c in per else NOT_RUN for c in classes]
+            rows.append([v.label] + cells + [fmt(v.mpc["overall"].get(key))])
+        lines += table(["Model"] + classes + ["overall"], rows)
+    return lines + [""]
+
+
+def _trial_sort_key(value: str) -> tuple:
+    try:
+        return (0, float(value), value)
+    except ValueError:
+        return (1, 0.0, value)
+
+
+def first_trial(traj: Dict[str, List[str]], class_name: str) -> Optional[figures.Trajectory]:
+    """The first trial (lowest trial id) of ``class_name`` in a trajectories table, time-sorted."""
+    idx = [i for i, c in enumerate(traj["class"]) if c == class_name]
+    if not idx:
+        return None
+    trial = min((traj["trial"][i] for i in idx), key=_trial_sort_key)
+    rows = [i for i in idx if traj["trial"][i] == trial]
+    t = np.asarray([traj["t"][i] for i in rows], dtype=float)
+    order = np.argsort(t, kind="stable")
+    col = lambda k: np.asarray([traj[k][i] for i in rows], dtype=float)[order]  # noqa: E731
+    return figures.Trajectory("", t[order], col("p_y"), col("p_z"))
+
+
+def _sawing_section(params: Params, run: RunFiles, out_dir: Path) -> List[str]:
+    lines = ["## Sawing trajectories (Fig. 4)", ""]
+    rows_v = run.variants + [run.mpc_baseline]
+    for cls in params.report.sawing_classes:
+        trajs, missing = [], []
+        for v in rows_v:
+            tr = first_trial(v.trajectories, cls) if v.trajectories is not None else None
+            if tr is None:
+                missing.append(v.label)
+                continue
+            tr.label = v.label
+            trajs.append(tr)
+        if not trajs:
+            lines += [f"{cls}: {NOT_RUN}", ""]
+            continue
+        name = f"sawing_{cls}.png"
+        figures.sawing_trajectories(cls, trajs, out_dir / name)
+        lines += [f"{cls} (first trial of each model): p_y relative to the sawing centre, p_z above the board.",
+                  "", f"![sawing {cls}]({name})", ""]
+        if missing:
+            lines += [f"{NOT_RUN}: {', '.join(missing)}", ""]
+    return lines
+
+
+# --------------------------------------------------------------------------- the report
+def write_report(params: Params, root: Path | str = ".", out_dir: Path | str = "reports") -> Path:
+    """Write ``reports/`` from the run's files under ``root``; returns the markdown path."""
+    root = Path(root)
+    out_dir = Path(out_dir)
+    if not out_dir.is_absolute():
+        out_dir = root / out_dir
+    run = load_run(params, root)  # every input read and checked before anything is written
+    if out_dir.exists():
+        shutil.rmtree(out_dir)  # no stale figure from an earlier run
+    out_dir.mkdir(parents=True)
+    lines = ["# cutting-dynamics: results of this run", "",
+             "Every number and figure below is read from this run's `metrics/` and `plots/`; "
+             f"inputs that do not exist are marked \"{NOT_RUN}\".", ""]
+    lines += _prediction_section(run)
+    lines += _horizon_section(run, out_dir)
+    lines += _embedding_section(run, out_dir)
+    lines += _closed_loop_section(params, run)
+    lines += _sawing_section(params, run, out_dir)
+    lines += _params_section(params, run, package_versions())
+    md = out_dir / "report.md"
+    md.write_text("\n".join(lines).rstrip("\n") + "\n")
+    return md

@@ -1,0 +1,42 @@
+"""The paper's LSTM dynamics model (Appendix): FC 9M -> 9M with tanh, 2 LSTM layers of
+hidden size 9, a linear layer to 3M (the next block's M x 3 displacements)."""
+
+from __future__ import annotations
+
+from typing import Dict, List, Optional, Tuple
+
+import torch
+from torch import nn
+
+from pipeline.models.base import BlockDynamics, State
+
+
+class LSTMDynamics(BlockDynamics):
+    """``x: B x T x 9M -> (Δp̂: B x T x 3M, (h, c))``, ``h, c: layers x B x hidden``."""
+
+    arch = "lstm"
+
+    def __init__(self, block_size: int = 10, hidden_size: int = 9, num_layers: int = 2) -> None:
+        super().__init__(block_size)
+        if hidden_size < 1 or num_layers < 1:
+            raise ValueError(f"hidden_size and num_layers must be >= 1, got {hidden_size}, {num_layers}")
+        self.hidden_size = hidden_size
+        self.num_layers = num_layers
+        self.input_layer = nn.Linear(self.in_features, self.in_features)
+        self.lstm = nn.LSTM(self.in_features, hidden_size, num_layers=num_layers, batch_first=True)
+        self.output_layer = nn.Linear(hidden_size, self.out_features)
+
+    def forward(self, x: torch.Tensor, state: Optional[State] = None) -> Tuple[torch.Tensor, State]:
+        z = torch.tanh(self.input_layer(x))
+        h, state = self.lstm(z, state)
+        return self.output_layer(h), state
+
+    def sizes(self) -> Dict[str, int]:
+        return {"hidden_size": self.hidden_size, "num_layers": self.num_layers}
+
+    def param_groups(self) -> Dict[str, List[nn.Parameter]]:
+        return {
+            "encoder": list(self.input_layer.parameters()),
+            "transition": list(self.lstm.parameters()),
+            "decoder": list(self.output_layer.parameters()),
+        }

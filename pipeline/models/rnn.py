@@ -1,0 +1,58 @@
+"""The RNN baseline (paper Appendix, after DeepMPC / Mitsioni et al. 2019): 6 fully
+connected tanh layers around 2 recurrent layers of 30 units.
+
+The six FC layers are split into an encoder (3 layers, 9M -> 9M -> 9M -> latent) and a
+decoder (3 layers, latent -> latent -> latent -> 3M, the last one linear because the
+normalised displacements are unbounded); the transition is ``nn.RNN`` (tanh) with 2
+layers of ``hidden_size`` units over the latent.  The groups ``encoder``, ``transition``
+and ``decoder`` are what the three training stages freeze and train (docs/models.md).
+"""
+
+from __future__ import annotations
+
+from typing import Dict, List, Optional, Tuple
+
+import torch
+from torch import nn
+
+from pipeline.models.base import BlockDynamics, State
+
+
+def _mlp(sizes: List[int], last_activation: bool) -> nn.Sequential:
+    layers: List[nn.Module] = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(a, b))
+        if last_activation or i < len(sizes) - 2:
+            layers.append(nn.Tanh())
+    return nn.Sequential(*layers)
+
+
+class RNNDynamics(BlockDynamics):
+    """``x: B x T x 9M -> (Δp̂: B x T x 3M, h)``, ``h: layers x B x hidden``."""
+
+    arch = "rnn"
+
+    def __init__(self, block_size: int = 10, hidden_size: int = 30, num_layers: int = 2) -> None:
+        super().__init__(block_size)
+        if hidden_size < 1 or num_layers < 1:
+            raise ValueError(f"hidden_size and num_layers must be >= 1, got {hidden_size}, {num_layers}")
+        self.hidden_size = hidden_size
+        self.num_layers = num_layers
+        d_in, d_out, d_h = self.in_features, self.out_features, hidden_size
+        self.encoder = _mlp([d_in, d_in, d_in, d_h], last_activation=True)
+        self.rnn = nn.RNN(d_h, d_h, num_layers=num_layers, nonlinearity="tanh", batch_first=True)
+        self.decoder = _mlp([d_h, d_h, d_h, d_out], last_activation=False)
+
+    def forward(self, x: torch.Tensor, state: Optional[State] = None) -> Tuple[torch.Tensor, State]:
+        h, state = self.rnn(self.encoder(x), state)
+        return self.decoder(h), state
+
+    def sizes(self) -> Dict[str, int]:
+        return {"hidden_size": self.hidden_size, "num_layers": self.num_layers}
+
+    def param_groups(self) -> Dict[str, List[nn.Parameter]]:
+        return {
+            "encoder": list(self.encoder.parameters()),
+            "transition": list(self.rnn.parameters()),
+            "decoder": list(self.decoder.parameters()),
+        }
