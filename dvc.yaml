@@ -1,14 +1,9 @@
 # The pipeline: params.yaml -> sim trials -> blocks -> models -> predictions / closed loop -> report.
 # Each stage lists its own code and exactly the params it reads.
 plots:
-  - MSE vs horizon (validation, mm^2):
+  - plots/evaluate:           # every variant and the baseline: MSE (mm^2) vs horizon (blocks)
       x: horizon
-      y:
-        plots/evaluate/rnn.csv: mse_mm2
-        plots/evaluate/lstm.csv: mse_mm2
-        plots/evaluate/lstm_c.csv: mse_mm2
-        plots/evaluate/lstm_lr_c.csv: mse_mm2
-        plots/evaluate/const_velocity.csv: mse_mm2
+      y: mse_mm2
   - plots/embedding.png
 
 stages:
