@@ -1,9 +1,18 @@
 # The pipeline: params.yaml -> sim trials -> blocks -> models -> predictions / closed loop -> report.
 # Each stage lists its own code and exactly the params it reads.
 plots:
-  - plots/evaluate:           # every variant and the baseline: MSE (mm^2) vs horizon (blocks)
+  - mse_vs_horizon:           # one figure, every variant + the baseline (a new variant: add its line)
+      template: linear
       x: horizon
-      y: mse_mm2
+      y:
+        plots/evaluate/rnn.csv: mse_mm2
+        plots/evaluate/lstm.csv: mse_mm2
+        plots/evaluate/lstm_c.csv: mse_mm2
+        plots/evaluate/lstm_lr_c.csv: mse_mm2
+        plots/evaluate/const_velocity.csv: mse_mm2
+      title: Validation MSE of the relative displacements vs horizon (per block)
+      x_label: horizon (blocks of 50 ms)
+      y_label: MSE (mm^2)
   - plots/embedding.png
 
 stages:
@@ -70,11 +79,17 @@ stages:
         - stages/evaluate.py
         - pipeline/evaluation/horizon.py
         - pipeline/models
+        - pipeline/data/datasets.py
+        - pipeline/data/normalise.py
         - data/blocks
         - models/${key}
       params:
         - evaluate
         - preprocess.history_blocks
+        - preprocess.block_size
+        - sim.control_hz
+        - train.seeds
+        - train.num_threads
       metrics:
         - metrics/evaluate/${key}.json
       plots:
@@ -87,10 +102,14 @@ stages:
     deps:
       - stages/evaluate.py
       - pipeline/evaluation/horizon.py
+      - pipeline/data/datasets.py
+      - pipeline/data/normalise.py
       - data/blocks
     params:
       - evaluate
       - preprocess.history_blocks
+      - preprocess.block_size
+      - sim.control_hz
     metrics:
       - metrics/evaluate/const_velocity.json
     plots:
@@ -143,11 +162,17 @@ stages:
     deps:
       - stages/report.py
       - pipeline/evaluation/report.py
+      - pipeline/evaluation/figures.py
+      - data/blocks/meta.json
       - metrics
       - plots
     params:
       - seed
-      - train.seeds
+      - train
       - models
+      - evaluate
+      - preprocess.history_blocks
+      - preprocess.block_size
+      - report
     outs:
       - reports

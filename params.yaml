@@ -11,9 +11,22 @@ sim:
   knife_height: 0.04
   knife_mass: 0.15
   start_clearance: 0.02      # the knife edge starts this far above the object (free space first)
-  collect_timeout_s: 40.0
+  collect_timeout_s: 60.0
   torque_stop_s: 0.5         # protective stop after this long at a joint torque limit
-  torque_limit_scale: 1.0
+  torque_limit_scale: 0.085   # the paper's weak YuMi: a push of ~12 N saturates a wrist joint
+  torque_limit_ratio: 0.99   # |tau|/limit counted as at the limit
+  knife_x: 0.4               # the knife starts above the object's centre at (knife_x, knife_y)
+  knife_y: 0.0
+  board_thickness: 0.02
+  # force law constants shared by all classes (docs/materials.md)
+  indent_factor: 0.02        # kappa: indentation stiffness = E kappa L_edge
+  xi_max: 1.5                # cap on the slice/push ratio
+  push_speed_floor: 1.0e-4   # m/s
+  stick_stiffness: 3000.0    # N/m stick spring of the flank friction
+  slice_filter_s: 0.05       # s: xi from the edge velocity low-passed over this time
+  board_stiffness: 1.0e4     # N/m
+  board_damping: 20.0        # N s/m
+  success_margin: 5.0e-4     # m: edge this close to the board = success
 
 collect:
   seed: 0
@@ -36,7 +49,7 @@ classes:
     material: {flesh_toughness: 20.0, skin_toughness: 120.0, skin_thickness: 0.002, stiffness: 1.0e5,
                mu_static: 0.35, mu_kinetic: 0.25, flank_pressure: 800.0, damping: 2.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.005, 0.005, 0.005], descent_rate: 0.006, saw_amplitude: 0.010, saw_frequency: 0.4}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.005, 0.005, 0.005], descent_rate: 0.003, saw_amplitude: 0.010, saw_frequency: 0.4}
       object_jitter: 0.2
     trials: {train: 6, val: 3, test_repetitions: 2}
   pepper:
@@ -46,7 +59,7 @@ classes:
     material: {flesh_toughness: 150.0, skin_toughness: 400.0, skin_thickness: 0.001, stiffness: 1.1e7,
                mu_static: 0.8, mu_kinetic: 0.3, flank_pressure: 1500.0, damping: 3.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.005, saw_amplitude: 0.015, saw_frequency: 0.6}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.003, saw_amplitude: 0.015, saw_frequency: 0.6}
       object_jitter: 0.2
     trials: {train: 6, val: 3, test_repetitions: 2}
   cucumber:
@@ -56,7 +69,7 @@ classes:
     material: {flesh_toughness: 125.0, skin_toughness: 450.0, skin_thickness: 0.0015, stiffness: 2.5e6,
                mu_static: 0.5, mu_kinetic: 0.35, flank_pressure: 2500.0, damping: 5.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.004, saw_amplitude: 0.015, saw_frequency: 0.5}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.0025, saw_amplitude: 0.015, saw_frequency: 0.5}
       object_jitter: 0.2
     trials: {train: 6, val: 3, test_repetitions: 2}
   cake:
@@ -66,7 +79,7 @@ classes:
     material: {flesh_toughness: 8.0, skin_toughness: 15.0, skin_thickness: 0.002, stiffness: 5.0e3,
                mu_static: 0.15, mu_kinetic: 0.12, flank_pressure: 100.0, damping: 1.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.006, 0.006, 0.006], descent_rate: 0.008, saw_amplitude: 0.005, saw_frequency: 0.2}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.006, 0.006, 0.006], descent_rate: 0.004, saw_amplitude: 0.005, saw_frequency: 0.2}
       object_jitter: 0.2
     trials: {train: 6, val: 2, test_repetitions: 2}
   eggplant:
@@ -74,9 +87,9 @@ classes:
     shape: cylinder
     size: {width: [0.055, 0.070], height: [0.055, 0.070], length: [0.15, 0.20], wall: [0.002, 0.003]}
     material: {flesh_toughness: 110.0, skin_toughness: 600.0, skin_thickness: 0.0015, stiffness: 1.5e6,
-               mu_static: 0.9, mu_kinetic: 0.5, flank_pressure: 5000.0, damping: 8.0}
+               mu_static: 0.9, mu_kinetic: 0.5, flank_pressure: 2000.0, damping: 8.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.003, saw_amplitude: 0.020, saw_frequency: 0.7}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.0025, saw_amplitude: 0.020, saw_frequency: 0.7}
       object_jitter: 0.2
     trials: {train: 5, val: 2, test_repetitions: 2}
   zucchini:
@@ -86,7 +99,7 @@ classes:
     material: {flesh_toughness: 100.0, skin_toughness: 350.0, skin_thickness: 0.001, stiffness: 2.0e6,
                mu_static: 0.55, mu_kinetic: 0.4, flank_pressure: 2500.0, damping: 5.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.004, saw_amplitude: 0.015, saw_frequency: 0.5}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.0025, saw_amplitude: 0.015, saw_frequency: 0.5}
       object_jitter: 0.2
     trials: {train: 5, val: 2, test_repetitions: 0}
   cheese:
@@ -96,27 +109,27 @@ classes:
     material: {flesh_toughness: 60.0, skin_toughness: 80.0, skin_thickness: 0.001, stiffness: 3.0e5,
                mu_static: 0.9, mu_kinetic: 0.7, flank_pressure: 3000.0, damping: 6.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.004, saw_amplitude: 0.010, saw_frequency: 0.5}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.0025, saw_amplitude: 0.010, saw_frequency: 0.5}
       object_jitter: 0.2
     trials: {train: 0, val: 0, test_repetitions: 2}
   potato:
     split: unseen
     shape: cylinder
     size: {width: [0.050, 0.065], height: [0.040, 0.055], length: [0.08, 0.11], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 75.0, skin_toughness: 160.0, skin_thickness: 0.001, stiffness: 2.0e6,
-               mu_static: 0.6, mu_kinetic: 0.4, flank_pressure: 4000.0, damping: 6.0}
+    material: {flesh_toughness: 150.0, skin_toughness: 160.0, skin_thickness: 0.001, stiffness: 2.0e6,
+               mu_static: 0.6, mu_kinetic: 0.4, flank_pressure: 4500.0, damping: 6.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.003, saw_amplitude: 0.020, saw_frequency: 0.6}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.002, saw_amplitude: 0.020, saw_frequency: 0.6}
       object_jitter: 0.2
     trials: {train: 0, val: 0, test_repetitions: 2}
   lemon:
     split: unseen
     shape: cylinder
     size: {width: [0.050, 0.060], height: [0.050, 0.060], length: [0.06, 0.08], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 40.0, skin_toughness: 700.0, skin_thickness: 0.004, stiffness: 8.0e5,
-               mu_static: 0.7, mu_kinetic: 0.45, flank_pressure: 3000.0, damping: 5.0}
+    material: {flesh_toughness: 40.0, skin_toughness: 600.0, skin_thickness: 0.003, stiffness: 8.0e5,
+               mu_static: 0.7, mu_kinetic: 0.45, flank_pressure: 2000.0, damping: 5.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.003, saw_amplitude: 0.020, saw_frequency: 0.7}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.002, saw_amplitude: 0.020, saw_frequency: 0.7}
       object_jitter: 0.2
     trials: {train: 0, val: 0, test_repetitions: 2}
 
@@ -191,13 +204,13 @@ mpc:
   workers: 2
   cem_iterations: 3
   cem_elite: 5
-  mppi_lambda: 1.0
+  mppi_lambda: 0.01           # MPPI temperature, in cost units
   oracle: false
   baseline_tracking: true
-  cost:
-    c_cut: 1.0
-    c_saw: 1.0
-    c_v: 1.0e-4
+  cost:                      # SI units (m, N); scales explained in docs/mpc.md
+    c_cut: 1.0e3
+    c_saw: 1.0e4
+    c_v: 1.0e-7
     d: 0.02
     eps: 0.005
   sampling:

@@ -129,6 +129,20 @@ class SimConfig:
     collect_timeout_s: float = _f(40.0, gt=0)
     torque_stop_s: float = _f(0.5, ge=0)  # protective stop after this long at a torque limit
     torque_limit_scale: float = _f(1.0, gt=0)  # scales the Panda's published torque limits
+    torque_limit_ratio: float = _f(0.99, gt=0, le=1)  # |tau|/limit counted as "at the limit"
+    # scene: the knife starts above the object's centre at (knife_x, knife_y)
+    knife_x: float = _f(0.5, gt=0)
+    knife_y: float = _f(0.0)
+    board_thickness: float = _f(0.02, gt=0)
+    # force law (pipeline/sim/force_law.py, docs/materials.md)
+    indent_factor: float = _f(0.02, gt=0)  # kappa: indentation stiffness = E kappa L_edge
+    xi_max: float = _f(2.0, ge=0)  # cap on the slice/push ratio xi (a real edge is not ideal)
+    push_speed_floor: float = _f(1.0e-4, gt=0)  # m/s, floor of |v_push| in xi
+    stick_stiffness: float = _f(3000.0, gt=0)  # N/m, the flanks' stick spring before slipping
+    slice_filter_s: float = _f(0.05, gt=0)  # s, low-pass of the edge velocity in xi
+    board_stiffness: float = _f(1.0e4, gt=0)  # N/m, the board under the edge
+    board_damping: float = _f(20.0, ge=0)  # N s/m
+    success_margin: float = _f(5.0e-4, ge=0)  # m, edge this close to the board = success
 
 
 # --------------------------------------------------------------------------- collect
@@ -226,13 +240,18 @@ class ReportConfig:
 # --------------------------------------------------------------------------- mpc
 @dataclass
 class CostConfig:
-    """The paper's Appendix cost: c_cut (p_z - p_table)^2 + c_saw max(0,|p_y - p_c| - d + eps)^2 + c_v |v|^2."""
+    """The paper's Appendix cost: c_cut max(0, p_z - p_table)^2 + c_saw max(0,|p_y - p_c| - d + eps)^2 + c_v |v|^2.
 
-    c_cut: float = _f(1.0, ge=0)
-    c_saw: float = _f(1.0, ge=0)
-    c_v: float = _f(1e-4, ge=0)
-    d: float = _f(0.02, gt=0)
-    eps: float = _f(0.005, ge=0)
+    SI units (m, N), position terms averaged over a block's M steps and summed over the H
+    blocks: c_cut 1e3 makes a decision 3 cm above the board cost ~5; c_v 1e-7 keeps the
+    effort a tie-breaker (<= 3e-4 per decision) so it never stops the descent (docs/mpc.md).
+    """
+
+    c_cut: float = _f(1.0e3, ge=0)
+    c_saw: float = _f(1.0e4, ge=0)
+    c_v: float = _f(1.0e-7, ge=0)
+    d: float = _f(0.02, gt=0)  # sawing half-range around the centre (m) ...
+    eps: float = _f(0.005, ge=0)  # ... minus this margin is free of cost
 
 
 @dataclass
@@ -258,7 +277,7 @@ class MpcConfig:
     workers: int = _f(2, ge=1)
     cem_iterations: int = _f(3, ge=1)
     cem_elite: int = _f(5, ge=1)
-    mppi_lambda: float = _f(1.0, gt=0)
+    mppi_lambda: float = _f(0.01, gt=0)  # MPPI temperature, in cost units
     oracle: bool = False  # also run the simulator-scored planner (upper bound)
     baseline_tracking: bool = True  # also run the tracking controller with general gains
     cost: CostConfig = field(default_factory=CostConfig)
@@ -383,6 +402,8 @@ def _check_rules(p: Params) -> None:
         lo, hi = getattr(p.mpc.sampling, key)
         if lo >= hi:
             raise ParamsError(f"mpc.sampling.{key}: min {lo} must be below max {hi}")
+    if p.mpc.cost.eps >= p.mpc.cost.d:
+        raise ParamsError(f"mpc.cost.eps: {p.mpc.cost.eps} must be below mpc.cost.d ({p.mpc.cost.d}), the free sawing band is d - eps")
     if p.mpc.cem_elite > p.mpc.n_candidates:
         raise ParamsError(f"mpc.cem_elite: {p.mpc.cem_elite} exceeds mpc.n_candidates ({p.mpc.n_candidates})")
 

@@ -3,7 +3,7 @@ the closed-loop report's mean cost.
 
 For a horizon of ``H`` blocks of ``M`` steps, per candidate::
 
-    C = c_cut Σ_k (p^z_k - p_table)^2
+    C = c_cut Σ_k max(0, p^z_k - p_table)^2
       + c_saw Σ_k max(0, |p^y_k - p_center| - d + ε)^2
       + c_v   Σ_k ||v_k||^2
 
@@ -12,6 +12,12 @@ force (Y, Z) commanded over that block.  A block has M positions: the position t
 block ``k`` are the **mean over its M steps**, so the sums run over blocks as in the paper
 and the weights do not change meaning with M.  Units are SI (m, N); ``docs/mpc.md``
 explains the default weights' scales.
+
+The cut term counts only the height *above* the board: the knife cannot go below it, so
+on every physically possible trajectory this is the paper's ``(p^z - p_table)^2``; it
+differs only on predictions that pass through the board, which an imperfect model makes
+near the end of a cut and which the two-sided term would punish by braking short of the
+board (measured on a test double: the two-sided term stalled 0.3 mm above the board).
 
 The sawing term is zero while the knife stays inside ``|p_y - p_center| < d - ε`` and
 quadratic beyond: it does not ask for sawing, it bounds it, so the planner saws only when
@@ -68,7 +74,7 @@ def cost_terms(
         raise ValueError(
             f"cost: f_r must be K x H x 2 matching positions {tuple(p.shape[:2])}, got {tuple(f_r.shape)}"
         )
-    cut = (p[..., 2] - p_table).square().mean(dim=2).sum(dim=1)
+    cut = torch.clamp(p[..., 2] - p_table, min=0.0).square().mean(dim=2).sum(dim=1)
     excess = torch.clamp((p[..., 1] - p_center).abs() - cfg.d + cfg.eps, min=0.0)
     saw = excess.square().mean(dim=2).sum(dim=1)
     effort = f_r.square().sum(dim=(1, 2))

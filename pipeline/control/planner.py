@@ -161,7 +161,8 @@ def make_planner(cfg: MpcConfig, seed: int = 0, kind: Optional[str] = None) -> P
     return Planner(cfg, seed)
 
 
-BlockRunner = Callable[[np.ndarray], Optional[np.ndarray]]  # f_r (Y, Z) -> M x 3 positions, None on failure
+# (block index h, f_r (Y, Z)) -> M x 3 positions, None on failure; h == 0 starts a candidate
+BlockRunner = Callable[[int, np.ndarray], Optional[np.ndarray]]
 PositionCost = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (K x H x M x 3, K x H x 2) -> K
 
 
@@ -171,8 +172,9 @@ def score_in_simulator(env, candidates: torch.Tensor, run_block: BlockRunner, co
     Args:
         env: a ``CuttingEnv`` with ``save_state()`` / ``restore_state(token)``.
         candidates: ``K x H x 2`` reference forces (N).
-        run_block: executes one block with a given ``f_r`` (Y, Z) from the env's current
-            state and returns its ``M x 3`` positions; ``None`` when the trial failed
+        run_block: ``run_block(h, f_yz)`` executes block ``h`` of a candidate with the
+            reference force ``f_yz`` (Y, Z) from the env's current state (``h == 0``: a
+            new candidate, from the restored state) and returns its ``M x 3`` positions; ``None`` when the trial failed
             (torque limit, non-finite state).  When the knife reaches the board early the
             runner pads with the last position (the knife rests on the board).
         cost: the same cost as the model-based planners, over absolute positions.
@@ -183,13 +185,13 @@ def score_in_simulator(env, candidates: torch.Tensor, run_block: BlockRunner, co
     """
     K, H, _ = candidates.shape
     token = env.save_state()
-    costs = torch.full((K,), float("inf"))
+    costs = torch.full((K,), float("inf"), dtype=torch.float64)
     forces = candidates.detach().cpu().numpy()
     try:
         for k in range(K):  # the simulator is not batched: one candidate after the other
             blocks = []
             for h in range(H):
-                pos = run_block(forces[k, h])
+                pos = run_block(h, forces[k, h])
                 if pos is None:
                     break
                 blocks.append(pos)
@@ -199,4 +201,6 @@ def score_in_simulator(env, candidates: torch.Tensor, run_block: BlockRunner, co
             env.restore_state(token)
     finally:
         env.restore_state(token)
+        if hasattr(env, "discard_state"):
+            env.discard_state(token)  # free the snapshot's pybullet memory
     return costs

@@ -9,11 +9,11 @@ is gathered with one fancy index, so a DataLoader with a batch sampler (and
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple
+from typing import Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, SequentialSampler
 
 from pipeline.data.blocks import N_FEATURES
 
@@ -125,3 +125,36 @@ class BlockWindows(Dataset):
 def identity_collate(batch: Window) -> Window:
     """The DataLoader ``collate_fn`` for :class:`BlockWindows`: batches come ready."""
     return batch
+
+
+class EpochShuffle(Sampler[int]):
+    """A random permutation of ``range(n)`` that depends only on ``(seed, epoch)``.
+
+    Lightning calls ``set_epoch`` at every epoch start (on ``batch_sampler.sampler``), so
+    a run resumed from a checkpoint sees the same batches as an uninterrupted one, unlike a
+    ``RandomSampler`` whose generator state is not checkpointed.
+    """
+
+    def __init__(self, n: int, seed: int) -> None:
+        self.n, self.seed, self.epoch = n, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self) -> Iterator[int]:
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        return iter(torch.randperm(self.n, generator=g).tolist())
+
+
+def window_loader(dataset: BlockWindows, batch_size: int, shuffle_seed: Optional[int] = None) -> DataLoader:
+    """Batches of windows, gathered in one index per batch (no per-sample collation).
+
+    ``shuffle_seed``: shuffle with :class:`EpochShuffle` (training); None keeps the order.
+    """
+    order: Sampler[int] = (SequentialSampler(dataset) if shuffle_seed is None
+                           else EpochShuffle(len(dataset), shuffle_seed))
+    return DataLoader(dataset, batch_sampler=BatchSampler(order, batch_size, drop_last=False),
+                      collate_fn=identity_collate, num_workers=0)

@@ -323,7 +323,8 @@ def preprocess(
             # inside the try: a failing embedding leaves no new data/blocks either
             from pipeline.evaluation.embedding import embed_d1_d2
 
-            embedding = embed_d1_d2(splits["train"], pp.embedding, params.seed, Path(embedding_plot))
+            embedding = embed_d1_d2(splits["train"], pp.embedding, params.seed, Path(embedding_plot),
+                                    others=[splits["val"], splits["test"]])
             _write_json(Path(embedding_metrics), embedding)
         _replace_dir(tmp, out_dir)
     finally:

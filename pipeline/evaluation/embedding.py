@@ -16,7 +16,8 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
-from typing import Dict, List
+from types import SimpleNamespace
+from typing import Dict, List, Sequence
 
 import numpy as np
 
@@ -76,12 +77,16 @@ def sequences(blocks: np.ndarray, trial_start: np.ndarray, trials: np.ndarray,
 def tsne_2d(x: np.ndarray, perplexity: float, n_iter: int, seed: int) -> np.ndarray:
     """``W x D`` -> ``W x 2`` t-SNE (Barnes-Hut, PCA init, one thread)."""
     from sklearn.manifold import TSNE
+    from threadpoolctl import threadpool_limits
 
     # perplexity must stay below the number of points (sklearn refuses otherwise)
     perp = min(perplexity, max(1.0, (x.shape[0] - 1) / 3.0))
     tsne = TSNE(n_components=2, perplexity=perp, max_iter=n_iter, init="pca",
                 learning_rate="auto", random_state=seed, n_jobs=1)
-    return tsne.fit_transform(x)
+    # one BLAS/OpenMP thread: on a shared 2-core machine extra spinning threads made
+    # the small per-iteration work up to 10x slower, and one thread keeps it reproducible
+    with threadpool_limits(limits=1):
+        return tsne.fit_transform(x)
 
 
 def silhouette(points: np.ndarray, labels: np.ndarray) -> float:
@@ -118,13 +123,33 @@ def plot_embeddings(emb: Dict[str, np.ndarray], labels: np.ndarray, scores: Dict
     plt.close(fig)
 
 
-def embed_d1_d2(train, cfg: EmbeddingConfig, seed: int, plot_path: Path) -> Dict:
+def _merge(parts: Sequence) -> SimpleNamespace:
+    """Concatenate preprocess ``SplitData`` objects (blocks, offsets, per-trial labels)."""
+    starts, off = [np.zeros(1, dtype=np.int64)], 0
+    for p in parts:
+        starts.append(p.trial_start[1:] + off)
+        off += int(p.trial_start[-1])
+    return SimpleNamespace(
+        blocks=np.concatenate([p.blocks for p in parts]),
+        trial_start=np.concatenate(starts),
+        trial_id=np.concatenate([p.trial_id for p in parts]),
+        trial_class=np.concatenate([p.trial_class for p in parts]),
+    )
+
+
+def embed_d1_d2(train, cfg: EmbeddingConfig, seed: int, plot_path: Path, others: Sequence = ()) -> Dict:
     """t-SNE of D1 and D2 on the same sequences of ``train`` (a preprocess ``SplitData``).
 
+    If the training split has fewer than two classes (e.g. recordings with one seen
+    object) there is no class structure to compare, so the trials of ``others`` (the
+    val/test splits) are added; ``data`` in the result says which were used.
     Writes the PNG to ``plot_path``; returns the metrics dict
     (``d1_silhouette``, ``d2_silhouette``, ``points``, ``trials``, ``classes``, ...).
     """
     t0 = time.perf_counter()
+    data = "train"
+    if len(set(train.trial_class.tolist())) < 2 and others:
+        train, data = _merge([train, *others]), "all splits"
     chosen = select_trials(train.trial_class, train.trial_id, cfg.trials, seed)
     x2, owner = sequences(train.blocks, train.trial_start, chosen, cfg.sequence_blocks, D2)
     x1, _ = sequences(train.blocks, train.trial_start, chosen, cfg.sequence_blocks, D1)
@@ -143,6 +168,7 @@ def embed_d1_d2(train, cfg: EmbeddingConfig, seed: int, plot_path: Path) -> Dict
         "trials": int(len(np.unique(owner))),
         "classes": len(set(labels.tolist())),
         "sequence_blocks": cfg.sequence_blocks,
+        "data": data,
     }
     # the run time is logged, not a metric: metrics must repeat exactly for the same params
     log.info("embedding: %s in %.1f s", result, time.perf_counter() - t0)

@@ -41,6 +41,7 @@ class Trajectory:
     t: np.ndarray
     p_y: np.ndarray
     p_z: np.ndarray
+    dashed: bool = False  # baselines
 
 
 def _save(fig: plt.Figure, path: Path) -> None:
@@ -71,8 +72,9 @@ def sawing_trajectories(class_name: str, trajectories: Sequence[Trajectory], pat
     the board) against time for one class, one line per model."""
     fig, (ax_y, ax_z) = plt.subplots(2, 1, figsize=(6.0, 5.0), sharex=True)
     for tr in trajectories:
-        ax_y.plot(tr.t, tr.p_y * 1e3, label=tr.label, linewidth=1.0)
-        ax_z.plot(tr.t, tr.p_z * 1e3, label=tr.label, linewidth=1.0)
+        style = "--" if tr.dashed else "-"
+        ax_y.plot(tr.t, tr.p_y * 1e3, style, label=tr.label, linewidth=1.0)
+        ax_z.plot(tr.t, tr.p_z * 1e3, style, label=tr.label, linewidth=1.0)
     ax_y.set_ylabel("$p_y$ (mm)")
     ax_z.set_ylabel("$p_z$ above board (mm)")
     ax_z.set_xlabel("time (s)")

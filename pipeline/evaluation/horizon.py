@@ -8,7 +8,7 @@ normalised blocks, ``future_f_r`` ``B x H x M x 3`` normalised reference forces 
 ``functools.partial(rollout, model)``; :func:`const_velocity` is the baseline.  One
 evaluation function serves both.
 
-Error definition (stated in every metrics file under ``definition``):
+Error definition (``horizon_error: per block`` in every metrics file):
 
 * The error is computed on the *relative displacements* of the blocks (the model's target),
   denormalised with the training :class:`~pipeline.data.normalise.Normalizer` and expressed
@@ -50,12 +50,8 @@ UNIT = "mm^2"
 BASELINES = ("const_velocity",)
 ROLES = ("seen", "unseen")
 SPLIT_ARRAYS = ("blocks", "trial_start", "trial_id", "trial_class", "trial_role")
-DEFINITION = (
-    "MSE of the denormalised relative displacements (mm^2). val_mse_by_horizon_mm2[h-1]: per "
-    "block, mean over windows and the M x 3 entries of the h-th predicted block of a recursive "
-    "rollout of max_horizon blocks (same windows for every h). test_mse_h{H}_mm2: mean over "
-    "windows of L+H blocks, the H predicted blocks and their M x 3 entries; total pools all windows."
-)
+# short, so `dvc metrics show` stays readable; the module docstring has the full definition
+DEFINITION = "per block"
 
 Predictor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -255,7 +251,7 @@ def summarise(
         "val_mse_mm2": {f"h{h}": _round(v) for h, v in enumerate(mean_curve, start=1)},
         "unit": UNIT,
         "seeds": seeds,
-        "definition": DEFINITION.replace("{H}", str(test_horizon)),
+        "horizon_error": DEFINITION,
     }
     if several:
         metrics[f"{key}_std"] = test_std
@@ -316,7 +312,10 @@ def evaluate_variant(
             f"{val_npz}: blocks of {block_size} steps but preprocess.block_size is "
             f"{params.preprocess.block_size}; re-run the preprocess stage"
         )
-    block_s = block_size / params.sim.control_hz
+    # the data's own sampling period (preprocess writes it to meta.json), else the params'
+    meta_path = blocks_dir / "meta.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    block_s = block_size * float(meta.get("step_s", 1.0 / params.sim.control_hz))
 
     if name in BASELINES:
         predictors: Dict[int, Predictor] = {-1: const_velocity}

@@ -21,7 +21,7 @@ import csv
 import json
 import re
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Optional, Sequence
@@ -43,6 +43,14 @@ MPC_METRICS = (
     ("saw_amplitude_mm", "Sawing amplitude (mm)"),
 )
 TRAJECTORY_COLUMNS = ("class", "trial", "t", "p_y", "p_z")
+CURVE_COLUMNS = ("horizon", "horizon_s", "mse_mm2")
+MSE_DEFINITION = (
+    "The error is on the relative displacements of the blocks, denormalised with the training "
+    "statistics. Test MSE: mean over the windows of L + H blocks, the H predicted blocks and their "
+    "M x 3 entries; *Total* pools the windows of both groups. MSE vs horizon: per block (not "
+    "cumulative), the error of the h-th predicted block of one recursive rollout, on the same "
+    "validation windows for every h."
+)
 TEST_KEY = re.compile(r"^test_mse_h(\d+)_mm2$")
 
 
@@ -102,17 +110,26 @@ def read_json(path: Path) -> Optional[dict]:
     return data
 
 
-def read_csv(path: Path, required: Sequence[str]) -> Optional[Dict[str, List[str]]]:
-    """Columns of a CSV file as lists of strings, or None if the file does not exist."""
+def read_csv(path: Path, required: Sequence[str], numeric: Sequence[str] = ()) -> Optional[Dict[str, List[str]]]:
+    """Columns of a CSV file as lists of strings, or None if the file does not exist.
+    ``numeric`` columns (and every ``mse_mm2*`` one) must parse as numbers."""
     if not path.exists():
         return None
     with path.open(newline="") as f:
         reader = csv.DictReader(f)
-        missing = [c for c in required if c not in (reader.fieldnames or [])]
+        fields = list(reader.fieldnames or [])
+        missing = [c for c in required if c not in fields]
         if missing:
             raise ReportError(f"{path}: missing columns {missing}")
         rows = list(reader)
-    return {c: [r[c] for r in rows] for c in reader.fieldnames or []}
+    cols = {c: [r[c] for r in rows] for c in fields}
+    for c in fields:
+        if c in numeric or c.startswith("mse_mm2"):
+            try:
+                [float(x) for x in cols[c]]
+            except (TypeError, ValueError) as exc:
+                raise ReportError(f"{path}: column '{c}' is not numeric ({exc})") from exc
+    return cols
 
 
 @dataclass
@@ -139,7 +156,6 @@ class RunFiles:
     embedding_png: Optional[Path]
     blocks_meta: Optional[dict]
     test_horizon: Optional[int] = None
-    warnings: List[str] = field(default_factory=list)
 
 
 def _test_horizon(variants: Sequence[Variant]) -> Optional[int]:
@@ -169,9 +185,10 @@ def load_run(params: Params, root: Path | str) -> RunFiles:
             name=name,
             label=label,
             evaluate=read_json(root / "metrics" / "evaluate" / f"{name}.json"),
-            curve=read_csv(root / "plots" / "evaluate" / f"{name}.csv", ("horizon", "horizon_s", "mse_mm2")),
+            curve=read_csv(root / "plots" / "evaluate" / f"{name}.csv", CURVE_COLUMNS, CURVE_COLUMNS),
             mpc=read_json(root / "metrics" / "mpc" / f"{name}.json"),
-            trajectories=read_csv(root / "plots" / "mpc" / name / "trajectories.csv", TRAJECTORY_COLUMNS),
+            trajectories=read_csv(root / "plots" / "mpc" / name / "trajectories.csv", TRAJECTORY_COLUMNS,
+                                  TRAJECTORY_COLUMNS[2:]),
             is_baseline=baseline,
         )
 
@@ -205,6 +222,14 @@ def package_versions() -> Dict[str, str]:
 
 
 # --------------------------------------------------------------------------- sections
+def _meta_value(v: Any) -> str:
+    if isinstance(v, list):
+        if all(isinstance(x, (str, int, float)) for x in v):
+            return ", ".join(fmt(x) for x in v) if v else "none"
+        return f"{len(v)} entries"
+    return fmt(v)
+
+
 def _params_section(params: Params, run: RunFiles, versions: Dict[str, str]) -> List[str]:
     lines = ["## Run parameters", ""]
     lines += [f"- `seed`: {params.seed}", f"- `train.seeds`: {list(params.train.seeds)}"]
@@ -223,8 +248,7 @@ def _params_section(params: Params, run: RunFiles, versions: Dict[str, str]) -> 
     if run.blocks_meta is None:
         lines += [f"data/blocks/meta.json: {NOT_RUN}"]
     else:
-        lines += table(["key", "value"], [(k, fmt(v) if not isinstance(v, list) else ", ".join(map(str, v)))
-                                          for k, v in flatten(run.blocks_meta).items()])
+        lines += table(["key", "value"], [(k, _meta_value(v)) for k, v in flatten(run.blocks_meta).items()])
     lines += ["", "Model hyper-parameters (`params.models`):", ""]
     rows = []
     for name, m in params.models.items():
@@ -251,7 +275,7 @@ def _prediction_section(run: RunFiles) -> List[str]:
     key = f"test_mse_h{h}_mm2"
     lines += [
         f"Test-split MSE of the relative displacements over H = {h} predicted blocks, in mm^2 "
-        "(mean ± std over seeds where several).",
+        "(mean ± sample std over seeds where several).",
         "",
     ]
     rows = []
@@ -263,10 +287,7 @@ def _prediction_section(run: RunFiles) -> List[str]:
         rows.append((v.label, *(fmt_mean_std(mean.get(p), std.get(p)) for p in ("seen", "unseen", "total")),
                      _seeds_note(v.evaluate)))
     lines += table(["Model", "Seen (mm^2)", "Unseen (mm^2)", "Total (mm^2)", "seeds"], rows)
-    definition = next((v.evaluate["definition"] for v in run.variants + [run.eval_baseline]
-                       if v.evaluate and "definition" in v.evaluate), None)
-    if definition:
-        lines += ["", f"Definition: {definition}"]
+    lines += ["", MSE_DEFINITION]
     return lines + [""]
 
 
@@ -335,7 +356,9 @@ def _closed_loop_section(params: Params, run: RunFiles) -> List[str]:
     if all(v.mpc is None for v in rows_v):
         return lines + [f"metrics/mpc: {NOT_RUN}", ""]
     classes = _mpc_classes(params, rows_v)
-    lines += ["Overall, per model:", ""]
+    # the paper marks the classes never seen in training with an asterisk
+    header = [f"{c}*" if c in params.classes and params.classes[c].split == "unseen" else c for c in classes]
+    lines += ["Overall, per model (classes marked * are unseen in training):", ""]
     rows = []
     for v in rows_v:
         if v.mpc is None:
@@ -354,7 +377,9 @@ def _closed_loop_section(params: Params, run: RunFiles) -> List[str]:
             per = v.mpc.get("classes") or {}
             cells = [fmt(per[c].get(key)) if c in per else NOT_RUN for c in classes]
             rows.append([v.label] + cells + [fmt(v.mpc["overall"].get(key))])
-        lines += table(["Model"] + classes + ["overall"], rows)
+        lines += table(["Model"] + header + ["overall"], rows)
+    lines += ["", f"{MISSING_VALUE}: the metrics file holds no value (e.g. mean cost and time to cut "
+              "when no trial of the class succeeded)."]
     return lines + [""]
 
 
@@ -388,7 +413,7 @@ def _sawing_section(params: Params, run: RunFiles, out_dir: Path) -> List[str]:
             if tr is None:
                 missing.append(v.label)
                 continue
-            tr.label = v.label
+            tr.label, tr.dashed = v.label, v.is_baseline
             trajs.append(tr)
         if not trajs:
             lines += [f"{cls}: {NOT_RUN}", ""]
@@ -416,9 +441,11 @@ def write_report(params: Params, root: Path | str = ".", out_dir: Path | str = "
     lines = ["# cutting-dynamics: results of this run", "",
              "Every number and figure below is read from this run's `metrics/` and `plots/`; "
              f"inputs that do not exist are marked \"{NOT_RUN}\".", ""]
-    lines += _prediction_section(run)
-    lines += _horizon_section(run, out_dir)
+    # the paper's order: embedding (Fig. 2), MSE vs horizon (Fig. 3), test MSE (Table II),
+    # closed loop (Table I, Fig. 4)
     lines += _embedding_section(run, out_dir)
+    lines += _horizon_section(run, out_dir)
+    lines += _prediction_section(run)
     lines += _closed_loop_section(params, run)
     lines += _sawing_section(params, run, out_dir)
     lines += _params_section(params, run, package_versions())

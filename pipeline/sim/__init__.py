@@ -1,0 +1,10 @@
+"""The pybullet cutting simulator: Panda + knife on a F/T-sensed joint, the force law, trials.
+
+``CuttingEnv`` (env.py) is the control-step interface; ``run_tracking_trial`` (tracking.py)
+the data-collection trial; ``python -m pipeline.sim trial ...`` runs one from the shell.
+"""
+
+from pipeline.sim.env import CuttingEnv, Observation, SimState
+from pipeline.sim.objects import sample_size
+
+__all__ = ["CuttingEnv", "Observation", "SimState", "sample_size"]

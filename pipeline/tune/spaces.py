@@ -203,6 +203,7 @@ def load_space(path: Path, kind: str, model: str, base: Params, root: Path,
 
     tree = to_dict(base)
     dims: List[Dimension] = []
+    wheres: Dict[str, str] = {}
     for raw_key, spec in entries.items():
         key = str(raw_key).replace("{model}", model)
         where = f"{path}: space entry '{raw_key}'"
@@ -215,13 +216,8 @@ def load_space(path: Path, kind: str, model: str, base: Params, root: Path,
             continue  # e.g. gamma for a variant without learning-rate decay
         if isinstance(current, (dict, list)):
             raise SpaceError(f"{where}: '{key}' is a section, not a value")
-        for value in dim.bounds():  # the schema's own bounds, through the real loader
-            try:
-                load_params(root, overrides=list(base_overrides) + to_overrides({key: value}, base),
-                            profiles=list(profiles))
-            except ParamsError as exc:
-                raise SpaceError(f"{where}: value {value!r} is not valid params: {exc}") from None
         dims.append(dim)
+        wheres[key] = where
     if not dims:
         raise SpaceError(f"{path}: space: every entry was skipped (if_set) for model '{model}'")
 
@@ -241,6 +237,7 @@ def load_space(path: Path, kind: str, model: str, base: Params, root: Path,
         load_params(root, overrides=list(base_overrides) + space.budget_overrides(), profiles=list(profiles))
     except ParamsError as exc:
         raise SpaceError(f"{path}: budget: {exc}") from None
+    _check_bounds(space, wheres, base, root, base_overrides, profiles)
     kind_ = space.pruner.get("type", "median")
     if kind_ not in PRUNERS:
         raise SpaceError(f"{path}: pruner.type: '{kind_}' is not one of {', '.join(PRUNERS)}")
@@ -250,6 +247,29 @@ def load_space(path: Path, kind: str, model: str, base: Params, root: Path,
         except (TypeError, ValueError) as exc:
             raise SpaceError(f"{path}: {what}: {exc}") from None
     return space
+
+
+def _check_bounds(space: Space, wheres: Mapping[str, str], base: Params, root: Path,
+                  base_overrides: Sequence[str], profiles: Sequence[str]) -> None:
+    """Every extreme value must pass the params schema (bounds and cross-key rules),
+    through the real loader: all lows at once, all highs at once (categorical choices by
+    index); only on a failure is each entry tried alone, to name it."""
+    extremes = [d.bounds() for d in space.dimensions]
+    for i in range(max(len(e) for e in extremes)):
+        values = {d.key: e[min(i, len(e) - 1)] for d, e in zip(space.dimensions, extremes)}
+        try:
+            load_params(root, overrides=list(base_overrides) + space.budget_overrides()
+                        + to_overrides(values, base), profiles=list(profiles))
+            continue
+        except ParamsError as exc:
+            combined = exc
+        for key, value in values.items():
+            try:
+                load_params(root, overrides=list(base_overrides) + space.budget_overrides()
+                            + to_overrides({key: value}, base), profiles=list(profiles))
+            except ParamsError as exc:
+                raise SpaceError(f"{wheres[key]}: value {value!r} is not valid params: {exc}") from None
+        raise SpaceError(f"{space.path}: space: the values {values} together are not valid params: {combined}")
 
 
 def _parse_entry(where: str, key: str, spec: Any) -> Dimension:

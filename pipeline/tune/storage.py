@@ -7,6 +7,8 @@ worker as failed instead of leaving them RUNNING forever.
 
 from __future__ import annotations
 
+import importlib.util
+import warnings
 from pathlib import Path
 from typing import Optional
 
@@ -34,6 +36,17 @@ def display_url(url: str) -> str:
         return url
 
 
+def normalize_url(url: str) -> str:
+    """``postgresql://`` with the installed driver: SQLAlchemy >= 2.1 defaults to psycopg 3,
+    the project installs psycopg2 (``psycopg2-binary``)."""
+    check_url(url)
+    parsed = sqlalchemy.engine.make_url(url)
+    if parsed.drivername == "postgresql" and importlib.util.find_spec("psycopg") is None \
+            and importlib.util.find_spec("psycopg2") is not None:
+        return parsed.set(drivername="postgresql+psycopg2").render_as_string(hide_password=False)
+    return url
+
+
 def check_url(url: str) -> str:
     """The URL's backend (``sqlite`` or ``postgresql``); StorageError for anything else."""
     try:
@@ -59,7 +72,12 @@ def probe(url: str, timeout_s: float = 5.0) -> None:
         if existing is None or not existing.is_dir():
             raise StorageError(f"--storage: cannot create {db}: {existing} is not a directory")
         return
-    engine = sqlalchemy.create_engine(url, connect_args={"connect_timeout": int(max(1, timeout_s))})
+    try:
+        engine = sqlalchemy.create_engine(normalize_url(url),
+                                          connect_args={"connect_timeout": int(max(1, timeout_s))})
+    except ImportError as exc:
+        raise StorageError(f"--storage: no PostgreSQL driver for {display_url(url)} ({exc}); "
+                           "pip install psycopg2-binary") from None
     try:
         with engine.connect():
             pass
@@ -84,7 +102,9 @@ def open_storage(url: str, heartbeat: bool = True) -> optuna.storages.RDBStorage
     if heartbeat:
         kwargs.update(heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S)
     try:
-        return optuna.storages.RDBStorage(url, **kwargs)
+        with warnings.catch_warnings():  # heartbeats are flagged experimental
+            warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+            return optuna.storages.RDBStorage(normalize_url(url), **kwargs)
     except Exception as exc:  # noqa: BLE001 - sqlalchemy/optuna raise many types here
         raise StorageError(f"--storage: cannot open {display_url(url)}: {exc}") from None
 

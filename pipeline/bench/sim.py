@@ -1,0 +1,72 @@
+"""Simulator speed: real-time factor of a full tracking trial vs bare pybullet stepping.
+
+Runs one whole tracking trial of a mid class (default cucumber, mid-range size, class
+gains, sawing) on one core and measures its wall time (reset excluded, the env reused as
+``collect`` does), then steps the same scene with ``stepSimulation`` only for the same
+number of physics steps.  ``realtime_factor`` = simulated time / wall time;
+``ratio_to_bare_pybullet`` = trial wall time / bare stepping wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any, Dict
+
+import numpy as np
+import pybullet as pb
+
+from pipeline.config import PROJECT_ROOT, load_params
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--object", default="cucumber", help="class to cut (default: cucumber)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="params override")
+
+
+def run(args: argparse.Namespace) -> Dict[str, Any]:
+    from pipeline.sim.env import CuttingEnv
+    from pipeline.sim.tracking import run_tracking_trial
+
+    params = load_params(PROJECT_ROOT, overrides=getattr(args, "set", []))
+    name = getattr(args, "object", "cucumber")
+    cls = params.classes[name]
+    size = {k: float(np.mean(getattr(cls.size, k))) for k in ("width", "height", "length", "wall")}
+    with CuttingEnv(params.sim) as env:
+        run_tracking_trial(params, name, cls.gains.cls, size, 0, env=env, timeout_s=0.5)  # warm-up
+        t0 = time.perf_counter()
+        trial = run_tracking_trial(params, name, cls.gains.cls, size, 0, env=env)
+        wall = time.perf_counter() - t0
+        env.reset(name, cls, size, 0)
+        physics_steps = (len(trial) - 1) * int(params.sim.substeps)
+        c = env.client
+        t0 = time.perf_counter()
+        for _ in range(physics_steps):
+            pb.stepSimulation(physicsClientId=c)
+        bare = time.perf_counter() - t0
+    sim_time = float(trial.t[-1])
+    return {
+        "object": name,
+        "outcome": trial.meta["outcome"],
+        "control_steps": len(trial) - 1,
+        "physics_steps": physics_steps,
+        "sim_time_s": sim_time,
+        "wall_time_s": wall,
+        "bare_wall_time_s": bare,
+        "realtime_factor": sim_time / wall,
+        "bare_realtime_factor": sim_time / bare,
+        "ratio_to_bare_pybullet": wall / bare,
+        "us_per_control_step": wall / max(len(trial) - 1, 1) * 1e6,
+    }
+
+
+def describe(result: Dict[str, Any]) -> str:
+    r = result
+    return "\n".join([
+        f"tracking trial ({r['object']}, {r['outcome']}): {r['sim_time_s']:.1f} s simulated, "
+        f"{r['control_steps']} control / {r['physics_steps']} physics steps",
+        f"  wall {r['wall_time_s']:.2f} s -> {r['realtime_factor']:.1f}x real time "
+        f"({r['us_per_control_step']:.0f} us per control step)",
+        f"  bare pybullet stepping: {r['bare_wall_time_s']:.2f} s ({r['bare_realtime_factor']:.1f}x real time); "
+        f"trial / bare = {r['ratio_to_bare_pybullet']:.2f}",
+    ])

@@ -1,0 +1,135 @@
+"""Training speed: seconds per epoch at the paper's data size, Lightning vs a plain loop.
+
+Synthetic normalised blocks of the paper's size (~210k train steps = ~21k blocks of M = 10
+in 34 trials, ~9k validation blocks in 15 trials) are written to a temporary directory and
+read through the real :class:`BlockWindows` / :func:`window_loader`.  The Lightning figure
+is the real training path (:class:`DynamicsModule` + :class:`Curriculum` +
+:func:`make_trainer` + per-epoch checkpoint) at ``H = train.horizon``; the plain loop runs
+the same model, loss, optimizer and batches without Lightning, one epoch right after each
+Lightning epoch.  Both include validation.  ``epoch_s`` is the fastest timed epoch (the
+least disturbed by other processes); the overhead ratio is the median of adjacent pairs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable, Dict, List
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+
+from pipeline.config import PROJECT_ROOT, load_params
+from pipeline.data.datasets import BlockWindows, window_loader
+from pipeline.models.curriculum import Curriculum, Phase
+from pipeline.models.module import DynamicsModule, multistep_loss
+from pipeline.models.registry import build_model
+from pipeline.models.train import VAL_BATCH, make_trainer, quiet_lightning
+
+PAPER_TRAIN_BLOCKS, PAPER_TRAIN_TRIALS = 21_000, 34
+PAPER_VAL_BLOCKS, PAPER_VAL_TRIALS = 9_000, 15
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--arch", default="lstm", choices=("lstm", "rnn"))
+    parser.add_argument("--epochs", type=int, default=3, help="timed epochs per loop (after one warm-up)")
+    parser.add_argument("--batch-size", type=int, default=0, help="0 = train.batch_size of params.yaml")
+    parser.add_argument("--scale", type=float, default=1.0, help="fraction of the paper's data size")
+
+
+def _write_split(path: Path, n_blocks: int, n_trials: int, M: int, rng: np.random.Generator) -> None:
+    cuts = np.linspace(0, n_blocks, n_trials + 1).round().astype(np.int64)
+    np.savez(path, blocks=rng.standard_normal((n_blocks, M, 9)).astype(np.float32), trial_start=cuts,
+             trial_id=np.array([f"t{i}" for i in range(n_trials)]),
+             trial_class=np.array(["synthetic"] * n_trials), trial_role=np.array(["seen"] * n_trials))
+
+
+class _InterleavedTimer(pl.Callback):
+    """Times each Lightning epoch (validation runs before ``on_train_epoch_end``) and right
+    after it one plain-loop epoch, so each pair sees the same machine load."""
+
+    def __init__(self, plain_epoch: Callable[[int], float]) -> None:
+        self.plain_epoch = plain_epoch
+        self.lightning_s: List[float] = []
+        self.plain_s: List[float] = []
+
+    def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._t = time.perf_counter()
+
+    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self.lightning_s.append(time.perf_counter() - self._t)
+        self.plain_s.append(self.plain_epoch(trainer.current_epoch))
+
+
+def _plain_loop(model, opt, train_loader, val_loader) -> Callable[[int], float]:
+    """One epoch (train + validation) of a plain PyTorch loop; returns its seconds."""
+
+    def epoch(e: int) -> float:
+        t = time.perf_counter()
+        train_loader.batch_sampler.sampler.set_epoch(e)
+        model.train()
+        for history, future, _ in train_loader:
+            opt.zero_grad(set_to_none=True)
+            loss = multistep_loss(model, history, future)
+            loss.backward()
+            opt.step()
+        model.eval()
+        with torch.no_grad():
+            for history, future, _ in val_loader:
+                multistep_loss(model, history, future)
+        return time.perf_counter() - t
+
+    return epoch
+
+
+def run(args: argparse.Namespace) -> Dict[str, Any]:
+    params = load_params(PROJECT_ROOT)
+    tc, L, H, M = params.train, params.preprocess.history_blocks, params.train.horizon, params.preprocess.block_size
+    batch = args.batch_size or tc.batch_size
+    torch.set_num_threads(tc.num_threads)
+    cfg = next(m for m in params.models.values() if m.arch == args.arch)
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        _write_split(d / "train.npz", int(PAPER_TRAIN_BLOCKS * args.scale), PAPER_TRAIN_TRIALS, M, rng)
+        _write_split(d / "val.npz", int(PAPER_VAL_BLOCKS * args.scale), PAPER_VAL_TRIALS, M, rng)
+        train_set, val_set = BlockWindows(d / "train.npz", L, H), BlockWindows(d / "val.npz", L, H)
+        epochs = args.epochs + 1  # the first pair warms up and is not counted
+
+        torch.manual_seed(0)
+        plain_model = build_model(args.arch, M)
+        opt = torch.optim.Adam(plain_model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        timer = _InterleavedTimer(_plain_loop(plain_model, opt, window_loader(train_set, batch, shuffle_seed=0),
+                                              window_loader(val_set, VAL_BATCH)))
+        with quiet_lightning():
+            pl.seed_everything(0, verbose=False)
+            module = DynamicsModule(build_model(args.arch, M), cfg.lr, cfg.weight_decay, H)
+            trainer = make_trainer(Curriculum([Phase(H, epochs, cfg.lr, cfg.weight_decay)]), [timer], d / "ckpt")
+            trainer.fit(module, window_loader(train_set, batch, shuffle_seed=0), window_loader(val_set, VAL_BATCH))
+        # min over epochs: the least disturbed by other load; the ratio pairs adjacent epochs
+        lightning_s, plain_s = min(timer.lightning_s[1:]), min(timer.plain_s[1:])
+        ratio = float(np.median(np.array(timer.lightning_s[1:]) / np.array(timer.plain_s[1:])))
+    steps = -(-len(train_set) // batch)
+    return {
+        "arch": args.arch, "batch_size": batch, "train_windows": len(train_set), "val_windows": len(val_set),
+        "steps_per_epoch": steps, "horizon": H, "history_blocks": L, "threads": tc.num_threads,
+        "epoch_s": lightning_s, "plain_epoch_s": plain_s,
+        "lightning_overhead_ratio": ratio,
+        "ms_per_step": 1e3 * lightning_s / steps,
+        "paper_training_min": lightning_s * (tc.epochs_per_horizon * (H - 1) + tc.final_epochs) / 60,
+    }
+
+
+def describe(r: Dict[str, Any]) -> str:
+    return "\n".join([
+        f"train ({r['arch']}, L={r['history_blocks']}, H={r['horizon']}, batch {r['batch_size']}, "
+        f"{r['threads']} thread(s)): {r['train_windows']} train / {r['val_windows']} val windows, "
+        f"{r['steps_per_epoch']} steps per epoch",
+        f"  Lightning epoch (train + val): {r['epoch_s']:.2f} s ({r['ms_per_step']:.2f} ms/step)",
+        f"  plain PyTorch loop:            {r['plain_epoch_s']:.2f} s",
+        f"  Lightning overhead ratio:      {r['lightning_overhead_ratio']:.2f}",
+        f"  one variant at the paper's 60 epochs: ~{r['paper_training_min']:.1f} min",
+    ])

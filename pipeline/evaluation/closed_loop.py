@@ -1,0 +1,369 @@
+"""Closed-loop cutting trials in the simulator: the MPC with a learned model, the tracking
+controller baseline and the simulator-scored oracle, on the same trials; their metrics.
+
+Trials: ``mpc.trials_per_class`` per class of ``params.classes`` (or a given subset).  A
+trial's object size and seeds come from ``mpc.seed``, the class name and the trial index
+only (:func:`pipeline.data.collect.stable_seed`), so every controller meets the same
+objects and a trial's result does not depend on which worker ran it.  The knife starts
+``sim.start_clearance`` above the object; the env reports success (board reached), the
+torque limit and non-finite states; ``mpc.timeout_s`` of simulated time is a timeout.
+
+Metrics per trial (:class:`TrialResult`):
+
+- ``mean_cost``: the Appendix cost per decision averaged over the trial, computed on the
+  *realised* trajectory with the one cost implementation: for every block ``j`` the cost
+  of the measured blocks ``j .. j+H-1`` (positions ``H x M x 3``, the block's mean
+  applied ``f_r`` on Y, Z as ``v``), averaged over ``j``.  The same number for the MPC,
+  the oracle and the tracking controller, independent of the model's own predictions.
+- ``time_to_cut_s``: simulated time until the knife reached the board (successes only).
+- ``saw_amplitude_mm``: half the peak-to-peak ``p_y`` while the knife edge is below the
+  object's top (in contact), mm; 0 if it never got there.
+
+:func:`summarize` averages them per class and overall: ``success_rate`` over all trials;
+``mean_cost`` and ``time_to_cut_s`` over the successful trials (the paper discards failed
+ones; ``null`` when none succeeded); ``saw_amplitude_mm`` over all trials (what the
+controller did, also when it failed).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from pipeline.config import Params
+from pipeline.control.cost import cutting_cost
+from pipeline.data.collect import stable_seed
+
+CONTROLLERS = ("mpc", "tracking", "oracle")
+METRIC_KEYS = ("success_rate", "mean_cost", "time_to_cut_s", "saw_amplitude_mm", "trials")
+TRAJECTORY_CLASSES = ("cake", "eggplant")  # the report's sawing figure (soft vs stiff)
+TRAJECTORY_COLUMNS = ("class", "trial", "t", "p_y", "p_z", "f_r_y", "f_r_z")
+DEFAULT_STATS = Path("data/blocks/stats.json")
+
+
+@dataclass
+class TrialSpec:
+    """One closed-loop trial: class, index, the env seed and the object size."""
+
+    class_name: str
+    trial: int
+    seed: int
+    size: Dict[str, float]
+
+
+@dataclass
+class TrialResult:
+    """Outcome and metrics of one trial, with its trajectory at the control rate.
+
+    Arrays (``N``): ``t`` s, ``p_y`` relative to the sawing centre (m), ``p_z`` height
+    above the board (m), ``f_r_y``/``f_r_z`` applied reference force (N).
+    """
+
+    class_name: str
+    role: str
+    trial: int
+    seed: int
+    size: Dict[str, float]
+    controller: str
+    outcome: str
+    time_s: float
+    time_to_cut_s: Optional[float]
+    mean_cost: float
+    saw_amplitude_mm: float
+    n_decisions: int
+    decision_ms_median: Optional[float]
+    wall_s: float
+    t: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    p_y: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    p_z: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    f_r_y: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    f_r_z: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+
+    @property
+    def success(self) -> bool:
+        return self.outcome == "success"
+
+
+# --------------------------------------------------------------------------- trials
+def plan_trials(params: Params, classes: Optional[Sequence[str]] = None,
+                trials_per_class: Optional[int] = None) -> List[TrialSpec]:
+    """The closed-loop trials, in a fixed order (class order of params, then index)."""
+    from pipeline.sim.tracking import sample_size  # pybullet only where trials are run
+
+    names = list(params.classes) if classes is None else list(classes)
+    unknown = [c for c in names if c not in params.classes]
+    if unknown:
+        raise KeyError(f"classes.{unknown[0]}: no such class (known: {', '.join(params.classes)})")
+    n = params.mpc.trials_per_class if trials_per_class is None else int(trials_per_class)
+    if n < 1:
+        raise ValueError(f"mpc.trials_per_class: must be >= 1, got {n}")
+    specs = []
+    for name in names:
+        for i in range(n):
+            seed = stable_seed(params.mpc.seed, "mpc", name, i)
+            size = sample_size(params.classes[name], np.random.default_rng(stable_seed(params.mpc.seed, "mpc-size", name, i)))
+            specs.append(TrialSpec(name, i, seed, size))
+    return specs
+
+
+def realised_cost(p: np.ndarray, f_r: np.ndarray, p_table: float, p_center: float, params: Params) -> float:
+    """Mean cost per decision of a measured trajectory (see module docstring).
+
+    p, f_r: ``N x 3`` positions (m) and applied reference forces (N) at the control rate.
+    """
+    M, H = params.preprocess.block_size, params.mpc.horizon
+    nb = p.shape[0] // M
+    if nb == 0:
+        return float("nan")
+    P = torch.as_tensor(p[: nb * M].reshape(nb, M, 3), dtype=torch.float64)
+    F = torch.as_tensor(f_r[: nb * M, 1:].reshape(nb, M, 2).mean(axis=1), dtype=torch.float64)  # nb x 2
+    h = min(H, nb)
+    windows = P.unfold(0, h, 1).permute(0, 3, 1, 2)  # W x h x M x 3
+    forces = F.unfold(0, h, 1).permute(0, 2, 1)  # W x h x 2
+    return float(cutting_cost(windows, forces, p_table, p_center, params.mpc.cost).mean())
+
+
+def saw_amplitude_mm(p: np.ndarray, object_top_z: float) -> float:
+    """Half the peak-to-peak ``p_y`` (mm) over the steps with the edge below the object's top."""
+    inside = p[:, 2] < object_top_z
+    if not inside.any():
+        return 0.0
+    y = p[inside, 1]
+    return float(0.5 * (y.max() - y.min()) * 1000.0)
+
+
+class TrialRunner:
+    """Runs trials of one controller in this process: one env, the model loaded once."""
+
+    def __init__(self, params: Params, controller: str, model_dir: Optional[Path],
+                 stats_path: Optional[Path] = None) -> None:
+        if controller not in CONTROLLERS:
+            raise ValueError(f"controller: '{controller}' is not one of {', '.join(CONTROLLERS)}")
+        self.params = params
+        self.controller = controller
+        self.model = self.normalizer = None
+        if controller == "mpc":
+            if model_dir is None:
+                raise ValueError("run_closed_loop: controller 'mpc' needs model_dir")
+            from pipeline.data.normalise import Normalizer
+            from pipeline.models.io import load_model
+
+            stats = Path(stats_path) if stats_path is not None else DEFAULT_STATS
+            if not stats.exists():
+                raise FileNotFoundError(f"{stats}: no normalisation statistics (run the preprocess stage)")
+            self.model, _info = load_model(model_dir)
+            self.normalizer = Normalizer.load(stats)
+        self._env = None
+
+    @property
+    def env(self):
+        if self._env is None:
+            from pipeline.sim.env import CuttingEnv
+
+            self._env = CuttingEnv(self.params.sim, gui=False)
+        return self._env
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+
+    def run(self, spec: TrialSpec) -> TrialResult:
+        wall = time.perf_counter()
+        if self.controller == "tracking":
+            res = self._tracking(spec)
+        else:
+            res = self._mpc(spec)
+        res.wall_s = time.perf_counter() - wall
+        return res
+
+    def _result(self, spec: TrialSpec, t: np.ndarray, p: np.ndarray, f_r: np.ndarray, outcome: str,
+                time_to_cut: Optional[float], decisions: List[float]) -> TrialResult:
+        env, params = self.env, self.params
+        p_table, p_center = float(env.board_z), float(env.object_center_y)
+        return TrialResult(
+            class_name=spec.class_name,
+            role=params.classes[spec.class_name].split,
+            trial=spec.trial,
+            seed=spec.seed,
+            size=spec.size,
+            controller=self.controller,
+            outcome=outcome,
+            time_s=float(t[-1]) if len(t) else 0.0,
+            time_to_cut_s=time_to_cut if outcome == "success" else None,
+            mean_cost=realised_cost(p, f_r, p_table, p_center, params),
+            saw_amplitude_mm=saw_amplitude_mm(p, float(env.object_top_z)),
+            n_decisions=len(decisions),
+            decision_ms_median=float(np.median(decisions) * 1000.0) if decisions else None,
+            wall_s=0.0,
+            t=t.astype(np.float64),
+            p_y=(p[:, 1] - p_center),
+            p_z=(p[:, 2] - p_table),
+            f_r_y=f_r[:, 1].copy(),
+            f_r_z=f_r[:, 2].copy(),
+        )
+
+    def _mpc(self, spec: TrialSpec) -> TrialResult:
+        from pipeline.control.mpc import build_controller
+
+        params, env = self.params, self.env
+        n_max = int(round(params.mpc.timeout_s * params.sim.control_hz))
+        kind = "oracle" if self.controller == "oracle" else params.mpc.planner
+        ctrl = build_controller(params, self.model, self.normalizer, seed=stable_seed(spec.seed, "planner"),
+                                max_steps=n_max, planner_kind=kind)
+        obs = env.reset(spec.class_name, params.classes[spec.class_name], spec.size, spec.seed,
+                        start_clearance=params.sim.start_clearance, timeout_s=params.mpc.timeout_s)
+        if kind == "oracle":
+            ctrl.use_oracle(env)
+        ctrl.reset(obs, p_table=env.board_z, p_center=env.object_center_y)
+        outcome: Optional[str] = None
+        for _ in range(n_max):
+            if obs.done:
+                outcome = obs.outcome
+                break
+            if not (np.all(np.isfinite(obs.p)) and np.all(np.isfinite(obs.f_s))):
+                outcome = "non_finite"
+                break
+            obs = env.step(ctrl.command(obs))
+        if outcome is None:
+            outcome = obs.outcome if obs.done else "timeout"
+        n = ctrl.n
+        return self._result(spec, ctrl.t[:n], ctrl.p[:n], ctrl.f_r[:n], str(outcome),
+                            float(obs.t) if outcome == "success" else None, ctrl.decision_s)
+
+    def _tracking(self, spec: TrialSpec) -> TrialResult:
+        from pipeline.sim.tracking import run_tracking_trial
+
+        params = self.params
+        gains = params.collect.general_gains
+        trial = run_tracking_trial(params, spec.class_name, gains, spec.size, spec.seed,
+                                   saw=gains.saw_frequency > 0, timeout_s=params.mpc.timeout_s, env=self.env)
+        outcome = str(trial.meta.get("outcome", "timeout"))
+        ttb = trial.meta.get("time_to_board_s")
+        return self._result(spec, trial.t, trial.p, trial.f_r, outcome,
+                            float(ttb) if ttb is not None else None, [])
+
+
+# --------------------------------------------------------------------------- workers
+_WORKER: Dict[str, TrialRunner] = {}
+
+
+def _init_worker(params: Params, controller: str, model_dir: Optional[Path], stats_path: Optional[Path]) -> None:
+    torch.set_num_threads(1)  # each worker one core; results identical to a 1-worker run
+    _WORKER["runner"] = TrialRunner(params, controller, model_dir, stats_path)
+
+
+def _run_in_worker(spec: TrialSpec) -> TrialResult:
+    return _WORKER["runner"].run(spec)
+
+
+def run_closed_loop(
+    params: Params,
+    controller: str,
+    model_dir: Path | None,
+    classes: list[str] | None = None,
+    trials_per_class: int | None = None,
+    workers: int | None = None,
+    stats_path: Path | None = None,
+) -> list[TrialResult]:
+    """Run the closed-loop trials of ``controller`` (``mpc`` | ``tracking`` | ``oracle``).
+
+    ``model_dir`` (``models/<name>``) and ``stats_path`` (default
+    ``data/blocks/stats.json``) are needed by ``mpc``.  ``workers`` processes (default
+    ``mpc.workers``; spawn, each with its own pybullet DIRECT client and one torch thread)
+    run independent trials; the results, in :func:`plan_trials` order, do not depend on it.
+    """
+    specs = plan_trials(params, classes, trials_per_class)
+    n_workers = max(1, min(params.mpc.workers if workers is None else int(workers), len(specs)))
+    if n_workers == 1:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # the same arithmetic as in a worker
+        runner = TrialRunner(params, controller, model_dir, stats_path)
+        try:
+            return [runner.run(s) for s in specs]
+        finally:
+            runner.close()
+            torch.set_num_threads(threads)
+    TrialRunner(params, controller, model_dir, stats_path)  # fail on bad input before spawning
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(n_workers, initializer=_init_worker, initargs=(params, controller, model_dir, stats_path)) as pool:
+        return list(pool.imap(_run_in_worker, specs, chunksize=1))
+
+
+# --------------------------------------------------------------------------- metrics
+def _mean(values: List[float]) -> Optional[float]:
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(values)) if values else None
+
+
+def _group(results: Sequence[TrialResult]) -> Dict[str, Any]:
+    ok = [r for r in results if r.success]
+    return {
+        "success_rate": float(len(ok) / len(results)) if results else 0.0,
+        "mean_cost": _mean([r.mean_cost for r in ok]),
+        "time_to_cut_s": _mean([r.time_to_cut_s for r in ok]),
+        "saw_amplitude_mm": _mean([r.saw_amplitude_mm for r in results]),
+        "trials": len(results),
+    }
+
+
+def summarize(results: Sequence[TrialResult]) -> dict:
+    """``{"overall": {...}, "classes": {"<class>": {...}}}`` with the keys of
+    :data:`METRIC_KEYS` (see the module docstring for each definition)."""
+    classes: Dict[str, List[TrialResult]] = {}
+    for r in results:
+        classes.setdefault(r.class_name, []).append(r)
+    return {"overall": _group(list(results)), "classes": {c: _group(rs) for c, rs in classes.items()}}
+
+
+def write_trajectories(results: Sequence[TrialResult], path: Path,
+                       classes: Sequence[str] = TRAJECTORY_CLASSES) -> Path:
+    """CSV ``class, trial, t, p_y, p_z, f_r_y, f_r_z`` of the trials of ``classes``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(TRAJECTORY_COLUMNS)
+        for r in results:
+            if r.class_name not in classes:
+                continue
+            for row in zip(r.t, r.p_y, r.p_z, r.f_r_y, r.f_r_z):
+                w.writerow([r.class_name, r.trial] + [f"{v:.6g}" for v in row])
+    os.replace(tmp, path)
+    return path
+
+
+def trial_table(results: Sequence[TrialResult]) -> List[Dict[str, Any]]:
+    """One plain dict per trial (no arrays): outcome, metrics, timing."""
+    keys = ("class_name", "role", "trial", "seed", "controller", "outcome", "time_s", "time_to_cut_s",
+            "mean_cost", "saw_amplitude_mm", "n_decisions", "decision_ms_median", "wall_s")
+    return [{k: getattr(r, k) for k in keys} for r in results]
+
+
+def run_mpc_stage(params: Params, name: str, controller: str = "mpc", root: Path | str = ".") -> dict:
+    """The ``mpc`` stage: run the trials, write ``metrics/mpc/<name>.json`` and
+    ``plots/mpc/<name>/`` (``trajectories.csv`` and ``trials.json``, the per-trial outcomes
+    with wall-clock timings, kept out of the metrics so that they stay reproducible)."""
+    root = Path(root)
+    model_dir = root / "models" / name if controller == "mpc" else None
+    if model_dir is not None and not model_dir.exists():
+        raise FileNotFoundError(f"{model_dir}: no trained model '{name}' (run the train stage)")
+    results = run_closed_loop(params, controller, model_dir, stats_path=root / DEFAULT_STATS)
+    metrics = summarize(results)
+    out = root / "metrics" / "mpc" / f"{name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    plots = root / "plots" / "mpc" / name
+    write_trajectories(results, plots / "trajectories.csv")
+    (plots / "trials.json").write_text(json.dumps(trial_table(results), indent=1) + "\n")
+    return metrics

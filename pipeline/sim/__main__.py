@@ -1,0 +1,75 @@
+"""``python -m pipeline.sim trial --object CLASS [--no-saw] [--seed N] [--set key=value ...] [--gui] [--render FILE.gif]``
+
+Runs one tracking trial with the class's gains on a sampled object and prints one JSON
+object (outcome, time to the board, peak force, mean descent, max torque ratio, ...).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import List, Optional
+
+import numpy as np
+
+from pipeline.config import PROJECT_ROOT, ParamsError, load_params
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m pipeline.sim", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("trial", help="run one tracking trial and print its summary as JSON")
+    t.add_argument("--object", required=True, help="class name (a key of classes: in params.yaml)")
+    t.add_argument("--no-saw", action="store_true", help="descend without sawing")
+    t.add_argument("--seed", type=int, default=0, help="seed of the object's size and the sensor noise")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="params override (repeatable)")
+    t.add_argument("--gui", action="store_true", help="show the pybullet GUI")
+    t.add_argument("--render", metavar="FILE.gif", help="write an animated GIF (CPU renderer, a frame every 0.1 s)")
+    t.add_argument("--root", default=str(PROJECT_ROOT), help="project root holding params.yaml")
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        params = load_params(args.root, overrides=args.set)
+    except ParamsError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.object not in params.classes:
+        print(f"error: classes.{args.object}: no such class (have {', '.join(params.classes)})", file=sys.stderr)
+        return 2
+    if args.render and not args.render.lower().endswith(".gif"):
+        print(f"error: --render {args.render}: the file must end in .gif", file=sys.stderr)
+        return 2
+    # Imported here so a bad command line fails fast, before pybullet starts.
+    from pipeline.sim.env import CuttingEnv
+    from pipeline.sim.objects import sample_size
+    from pipeline.sim.tracking import run_tracking_trial
+
+    cls = params.classes[args.object]
+    size = sample_size(cls, np.random.default_rng(args.seed))
+    with CuttingEnv(params.sim, gui=args.gui) as env:
+        recorder = None
+        if args.render:
+            from pipeline.sim.render import GifRecorder
+
+            recorder = GifRecorder(env.client, (params.sim.knife_x, params.sim.knife_y, env.board_z + 0.04))
+        trial = run_tracking_trial(params, args.object, cls.gains.cls, size, args.seed, saw=not args.no_saw,
+                                   env=env, on_step=(lambda o: recorder.maybe_grab(o.t)) if recorder else None)
+        if recorder is not None:
+            recorder.save(args.render)
+    m = trial.meta
+    out = {k: m[k] for k in ("class", "outcome", "time_to_board_s", "peak_force_z_n", "mean_descent_mm_s",
+                             "max_torque_ratio", "seed", "saw", "size")}
+    out["steps"] = len(trial)
+    out["duration_s"] = float(trial.t[-1])
+    if args.render:
+        out["render"] = args.render
+    print(json.dumps(out, sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,168 @@
+"""The Franka Panda (``pybullet_data/franka_panda/panda.urdf``) holding the knife.
+
+The arm URDF is generated once per knife geometry: the stock Panda with absolute mesh
+paths, the fingers locked (fixed joints: they hold the knife's tang) and the knife link on
+a fixed joint (:mod:`pipeline.sim.knife`).  The arm is driven by joint-velocity motors whose
+maximum force is the joint's published torque limit (x ``sim.torque_limit_scale``), so a
+too-hard push saturates them as on the real robot.  The Cartesian command becomes joint
+velocities through the Jacobian at the knife edge by damped least squares, with an
+orientation-holding angular velocity.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+import tempfile
+from pathlib import Path
+from typing import List, Sequence, Tuple
+
+import numpy as np
+import pybullet as pb
+import pybullet_data
+
+from pipeline.config import SimConfig
+from pipeline.sim.knife import CUTTING_ORIENTATION, KNIFE_JOINT, KnifeGeometry
+
+DLS_DAMPING = 1e-3  # lambda^2 of the damped least squares (m^2)
+ORIENTATION_GAIN = 5.0  # 1/s, angular velocity per rad of orientation error
+# A home posture near the cutting pose (elbow up, hand down) to seed the IK.
+HOME_Q = (0.0, 0.2, 0.0, -2.2, 0.0, 2.4, 0.785)
+
+
+def panda_urdf_text(knife: KnifeGeometry) -> str:
+    """The stock Panda URDF with absolute meshes, locked fingers and the knife link."""
+    src = Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.urdf"
+    text = src.read_text()
+    text = text.replace("package://meshes/", f"{src.parent / 'meshes'}/")
+    text = re.sub(r'(<joint name="panda_finger_joint[12]" type=)"prismatic"', r'\1"fixed"', text)
+    return text.replace("</robot>", knife.urdf() + "</robot>")
+
+
+def write_panda_urdf(knife: KnifeGeometry) -> Path:
+    """Write the generated URDF to a temp file named by its content (reused if present)."""
+    text = panda_urdf_text(knife)
+    digest = hashlib.sha1(text.encode()).hexdigest()[:12]
+    path = Path(tempfile.gettempdir()) / f"cutting_panda_knife_{digest}.urdf"
+    if not path.exists():
+        tmp = path.with_suffix(f".{np.random.randint(1 << 30)}.tmp")
+        tmp.write_text(text)
+        tmp.replace(path)
+    return path
+
+
+class Robot:
+    """The arm in one pybullet client: joint indices, limits and the velocity command."""
+
+    def __init__(self, client: int, sim: SimConfig, base_position: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+        self.client = client
+        self.knife = KnifeGeometry.from_sim(sim)
+        path = write_panda_urdf(self.knife)
+        self.body = pb.loadURDF(str(path), basePosition=list(base_position), useFixedBase=True,
+                                flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
+        self.arm_joints: List[int] = []
+        limits: List[float] = []
+        self.knife_joint = -1
+        for j in range(pb.getNumJoints(self.body, physicsClientId=client)):
+            info = pb.getJointInfo(self.body, j, physicsClientId=client)
+            name = info[1].decode()
+            if info[2] == pb.JOINT_REVOLUTE:
+                self.arm_joints.append(j)
+                limits.append(float(info[10]))
+            if name == KNIFE_JOINT:
+                self.knife_joint = j
+            # The knife has no collision shape; the arm must not touch anything either.
+            pb.setCollisionFilterGroupMask(self.body, j, 0, 0, physicsClientId=client)
+        pb.setCollisionFilterGroupMask(self.body, -1, 0, 0, physicsClientId=client)
+        if len(self.arm_joints) != 7 or self.knife_joint < 0:
+            raise RuntimeError(f"{path}: expected 7 arm joints and '{KNIFE_JOINT}'")
+        self.knife_link = self.knife_joint  # the child link index equals its joint index
+        self.torque_limits = [lim * float(sim.torque_limit_scale) for lim in limits]
+        self.inv_limits = [1.0 / t for t in self.torque_limits]
+        # calculateJacobian's local position is relative to the link's centre of mass.
+        com = self.knife.com_from_edge
+        self.edge_from_com = [-com[0], -com[1], -com[2]]
+        self.state_joints = self.arm_joints + [self.knife_joint]
+        pb.enableJointForceTorqueSensor(self.body, self.knife_joint, True, physicsClientId=client)
+        for j in range(-1, pb.getNumJoints(self.body, physicsClientId=client)):
+            # No artificial damping: the motors and the force law are the only resistances.
+            pb.changeDynamics(self.body, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=client)
+        self._zeros = [0.0] * 7
+
+    # ------------------------------------------------------------------ posture
+    def reset_to(self, edge_position: Sequence[float], iterations: int = 60) -> None:
+        """Put the arm (at rest) where the knife edge is at ``edge_position`` in the cutting orientation."""
+        c = self.client
+        for j, q in zip(self.arm_joints, HOME_Q):
+            pb.resetJointState(self.body, j, q, 0.0, physicsClientId=c)
+        err = math.inf
+        for _ in range(iterations):
+            # IK on the knife link frame (= the edge): iterate from the current posture.
+            q = pb.calculateInverseKinematics(self.body, self.knife_link, list(edge_position),
+                                              list(CUTTING_ORIENTATION), restPoses=list(HOME_Q),
+                                              maxNumIterations=100, residualThreshold=1e-7,
+                                              physicsClientId=c)
+            for j, qi in zip(self.arm_joints, q):
+                pb.resetJointState(self.body, j, qi, 0.0, physicsClientId=c)
+            pos, orn = self.edge_pose()
+            err = math.dist(pos, edge_position)
+            rot = math.sqrt(sum(w * w for w in orientation_error(orn, CUTTING_ORIENTATION)))
+            if err < 1e-5 and rot < 1e-4:
+                break
+        if err > 1e-3:
+            raise RuntimeError(f"sim: the knife cannot reach {list(edge_position)} (IK error {err:.4f} m)")
+        self.hold()
+
+    def hold(self) -> None:
+        """Velocity motors at zero with the torque limits (also disables the default motors)."""
+        pb.setJointMotorControlArray(self.body, self.arm_joints, pb.VELOCITY_CONTROL,
+                                     targetVelocities=self._zeros, forces=self.torque_limits,
+                                     physicsClientId=self.client)
+
+    # ------------------------------------------------------------------ kinematics
+    def edge_pose(self) -> Tuple[Tuple[float, float, float], Tuple[float, float, float, float]]:
+        """Forward kinematics of the knife edge: world position and (x, y, z, w) orientation."""
+        ls = pb.getLinkState(self.body, self.knife_link, computeForwardKinematics=True,
+                             physicsClientId=self.client)
+        return ls[4], ls[5]
+
+    def edge_state(self) -> tuple:
+        """``(position, orientation, linear velocity)`` of the knife edge (one pybullet call)."""
+        ls = pb.getLinkState(self.body, self.knife_link, computeLinkVelocity=True,
+                             computeForwardKinematics=True, physicsClientId=self.client)
+        return ls[4], ls[5], ls[6]
+
+    def joint_velocities(self, q: Sequence[float], u: Sequence[float], orientation: Sequence[float]) -> List[float]:
+        """Joint velocities for the edge velocity ``u`` (3,) with the orientation held.
+
+        Damped least squares on the 6 x 7 Jacobian at the edge:
+        ``dq = J^T (J J^T + lambda^2 I)^-1 [u; w]`` with ``w`` the angular velocity that
+        turns ``orientation`` back to the cutting orientation.
+        """
+        jl, ja = pb.calculateJacobian(self.body, self.knife_link, self.edge_from_com, list(q),
+                                      self._zeros, self._zeros, physicsClientId=self.client)
+        J = np.array(jl + ja)  # 6 x 7
+        w = orientation_error(orientation, CUTTING_ORIENTATION)
+        v = np.array([u[0], u[1], u[2], ORIENTATION_GAIN * w[0], ORIENTATION_GAIN * w[1], ORIENTATION_GAIN * w[2]])
+        A = J @ J.T
+        A[np.diag_indices(6)] += DLS_DAMPING
+        return (J.T @ np.linalg.solve(A, v)).tolist()
+
+    def command(self, dq: Sequence[float]) -> None:
+        pb.setJointMotorControlArray(self.body, self.arm_joints, pb.VELOCITY_CONTROL,
+                                     targetVelocities=dq, forces=self.torque_limits,
+                                     physicsClientId=self.client)
+
+
+def orientation_error(q: Sequence[float], q_des: Sequence[float]) -> Tuple[float, float, float]:
+    """Rotation vector (rad, world frame) from ``q`` to ``q_des`` ((x, y, z, w) quaternions)."""
+    x1, y1, z1, w1 = q_des
+    x2, y2, z2, w2 = -q[0], -q[1], -q[2], q[3]  # conjugate of q
+    # q_err = q_des * conj(q)
+    w = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+    x = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+    y = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+    z = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+    s = 2.0 if w >= 0.0 else -2.0  # shortest way round
+    return s * x, s * y, s * z

@@ -1,0 +1,56 @@
+"""The wrist force/torque sensor: the knife joint's reaction force, as the robot would read it.
+
+pybullet reports a sensed fixed joint's reaction in the child (knife) link frame, as the
+force the knife exerts on the hand; the force *on the knife* in the world frame is therefore
+``-R r`` with ``R`` the knife link's orientation.  It contains everything the joint carries:
+the force law's force, the knife's weight and its inertia.  The reading is tared at trial
+start (the knife's weight at rest) and Gaussian noise of ``sim.sensor_noise_n`` is added.
+"""
+
+from __future__ import annotations
+
+import random
+from typing import Sequence, Tuple
+
+
+def rotate(q: Sequence[float], v: Sequence[float]) -> Tuple[float, float, float]:
+    """Rotate ``v`` by the unit quaternion ``q`` = (x, y, z, w) (plain floats)."""
+    x, y, z, w = q
+    vx, vy, vz = v
+    # t = 2 q_vec x v ; v' = v + w t + q_vec x t
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx))
+
+
+class ForceSensor:
+    """Tared, noisy world-frame force from the knife joint's reaction."""
+
+    def __init__(self, noise_std: float, seed: int) -> None:
+        self.noise_std = float(noise_std)
+        self.rng = random.Random(seed)
+        self.tare = (0.0, 0.0, 0.0)
+
+    @staticmethod
+    def world_force(reaction: Sequence[float], orientation: Sequence[float]) -> Tuple[float, float, float]:
+        """Force on the knife in the world frame from the joint reaction (link frame)."""
+        fx, fy, fz = rotate(orientation, reaction[:3])
+        return -fx, -fy, -fz
+
+    def set_tare(self, reaction: Sequence[float], orientation: Sequence[float]) -> None:
+        self.tare = self.world_force(reaction, orientation)
+
+    def read(self, reaction: Sequence[float], orientation: Sequence[float]) -> Tuple[float, float, float]:
+        fx, fy, fz = self.world_force(reaction, orientation)
+        t, g, s = self.tare, self.rng.gauss, self.noise_std
+        if s > 0.0:
+            return fx - t[0] + g(0.0, s), fy - t[1] + g(0.0, s), fz - t[2] + g(0.0, s)
+        return fx - t[0], fy - t[1], fz - t[2]
+
+    def get_state(self) -> tuple:
+        return (self.rng.getstate(), self.tare)
+
+    def set_state(self, token: tuple) -> None:
+        self.rng.setstate(token[0])
+        self.tare = token[1]

@@ -1,0 +1,140 @@
+"""The two objectives: what one Optuna trial runs and the number it returns.
+
+Every trial loads the project's params (``params.yaml`` + profiles + ``--set`` + the
+space's budget + the trial's values, as ``dotted.key=value`` overrides through
+:func:`pipeline.config.load_params`) and calls the project's own code:
+
+* ``train``: :func:`pipeline.models.train.train_variant` in a scratch directory, with the
+  Lightning pruning callback reporting ``val_loss_h`` (the validation loss at
+  H = ``train.horizon``, comparable across curriculum epochs) each epoch; the value is the
+  final validation MSE at H (normalised units).
+* ``mpc``: :func:`pipeline.evaluation.closed_loop.run_closed_loop` with the trained
+  ``models/<name>`` on the *seen* classes only; the value is the mean over closed-loop
+  trials of the time to cut, a failed trial counting ``mpc.timeout_s x failure_penalty``.
+  The MPC's own cost is never the objective (it is what is being tuned).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Sequence
+
+import optuna
+
+from pipeline.config import Params, load_params
+from pipeline.tune.spaces import Space, to_overrides
+
+BLOCK_FILES = ("train.npz", "val.npz", "stats.json")
+PRUNE_MONITOR = "val_loss_h"  # DynamicsModule: the loss at train.horizon in every epoch
+
+
+class PrerequisiteError(RuntimeError):
+    """An input the study needs (blocks, a trained model) is missing."""
+
+
+def blocks_dir_for(root: Path) -> Path:
+    """``root/data/blocks``, checked: the train study needs the preprocess stage's outs."""
+    blocks = Path(root) / "data" / "blocks"
+    missing = [f for f in BLOCK_FILES if not (blocks / f).exists()]
+    if missing:
+        raise PrerequisiteError(
+            f"{blocks}: missing {', '.join(missing)}; run `dvc repro preprocess` first")
+    return blocks
+
+
+def model_dir_for(root: Path, model: str) -> Path:
+    """``root/models/<model>``, checked: the mpc study needs the trained model."""
+    from pipeline.models.io import MODEL_FILE, list_seeds
+
+    path = Path(root) / "models" / model
+    if not (path / MODEL_FILE).exists() and not list_seeds(path):
+        raise PrerequisiteError(
+            f"{path}: no trained model; run `dvc repro train@{model}` first")
+    return path
+
+
+def trial_params(trial: optuna.Trial, space: Space, root: Path, base: Params,
+                 base_overrides: Sequence[str], profiles: Sequence[str]) -> Params:
+    """Suggest the space's values for ``trial`` and load the params they make."""
+    values = {d.key: d.suggest(trial) for d in space.dimensions}
+    overrides = list(base_overrides) + space.budget_overrides() + to_overrides(values, base)
+    return load_params(root, overrides=overrides, profiles=list(profiles))
+
+
+def make_train_objective(space: Space, root: Path, base: Params, base_overrides: Sequence[str],
+                         profiles: Sequence[str]) -> Callable[[optuna.Trial], float]:
+    """Validation MSE at H = ``train.horizon`` of variant ``space.model`` (minimise)."""
+    from optuna_integration import PyTorchLightningPruningCallback
+
+    from pipeline.models.train import train_variant
+
+    blocks = blocks_dir_for(root)
+
+    def objective(trial: optuna.Trial) -> float:
+        params = trial_params(trial, space, root, base, base_overrides, profiles)
+        pruning = PyTorchLightningPruningCallback(trial, monitor=PRUNE_MONITOR)
+        with tempfile.TemporaryDirectory(prefix="tune-") as scratch:
+            result = train_variant(params, space.model, blocks, Path(scratch) / "model",
+                                   seed=params.train.seeds[0], callbacks=[pruning], resume=False,
+                                   cache_dir=Path(scratch) / "cache")
+        trial.set_user_attr("epochs", int(result["epochs"]))
+        trial.set_user_attr("train_loss", float(result["train_loss"]))
+        return float(result["val_loss"])
+
+    return objective
+
+
+def closed_loop_score(results: Sequence[Any], timeout_s: float, failure_penalty: float) -> Dict[str, float]:
+    """Mean time to cut over closed-loop trials, a failure counting ``timeout_s x penalty``.
+
+    ``results``: :class:`pipeline.evaluation.closed_loop.TrialResult` items (``success``,
+    ``time_to_cut_s``).  Returns ``score``, ``success_rate``, ``mean_time_success_s``, ``n``.
+    """
+    if not results:
+        raise ValueError("closed loop: no trials ran (are there seen classes?)")
+    times: List[float] = []
+    ok: List[float] = []
+    for r in results:
+        if r.success:
+            times.append(float(r.time_to_cut_s))
+            ok.append(float(r.time_to_cut_s))
+        else:
+            times.append(timeout_s * failure_penalty)
+    return {
+        "score": sum(times) / len(times),
+        "success_rate": len(ok) / len(results),
+        "mean_time_success_s": sum(ok) / len(ok) if ok else float("nan"),
+        "n": float(len(results)),
+    }
+
+
+def seen_classes(params: Params) -> List[str]:
+    return [name for name, c in params.classes.items() if c.split == "seen"]
+
+
+def make_mpc_objective(space: Space, root: Path, base: Params, base_overrides: Sequence[str],
+                       profiles: Sequence[str]) -> Callable[[optuna.Trial], float]:
+    """Closed-loop time to cut on seen classes with failures penalised (minimise)."""
+    from pipeline.evaluation.closed_loop import run_closed_loop
+
+    model_dir = model_dir_for(root, space.model)
+    penalty = float(space.objective.get("failure_penalty", 2.0))
+    classes = seen_classes(base)
+    if not classes:
+        raise PrerequisiteError("classes: no seen class to tune the MPC on")
+
+    def objective(trial: optuna.Trial) -> float:
+        params = trial_params(trial, space, root, base, base_overrides, profiles)
+        results = run_closed_loop(params, "mpc", model_dir, classes=list(classes),
+                                  trials_per_class=params.mpc.trials_per_class,
+                                  workers=params.mpc.workers)
+        score = closed_loop_score(results, params.mpc.timeout_s, penalty)
+        for key in ("success_rate", "mean_time_success_s"):
+            trial.set_user_attr(key, score[key])
+        return score["score"]
+
+    return objective
+
+
+OBJECTIVES = {"train": make_train_objective, "mpc": make_mpc_objective}

@@ -1,0 +1,30 @@
+"""Train one model variant for every seed of ``train.seeds``.
+
+    python stages/train.py NAME
+
+Writes models/NAME/seed<s>/{model.pt,curve.csv} and plots/train/NAME.csv (the first
+seed's curve: the seed that ``load_model("models/NAME")`` loads).
+"""
+
+import sys
+
+import torch
+
+from pipeline.config import load_params
+from pipeline.models.train import train_seeds
+
+
+def main() -> None:
+    if len(sys.argv) != 2:
+        sys.exit(__doc__)
+    name = sys.argv[1]
+    params = load_params()
+    torch.set_num_threads(params.train.num_threads)
+    results = train_seeds(params, name, "data/blocks", f"models/{name}", f"plots/train/{name}.csv")
+    for seed, r in results.items():
+        print(f"{name} seed {seed}: val_loss (H={params.train.horizon}) {r['val_loss']:.4f} "
+              f"after {r['epochs']} epochs in {r['seconds']:.1f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,207 @@
+"""The report stage on small generated metrics/plots: the tables carry exactly the numbers of
+the files, missing inputs say "not run", and the output is byte-reproducible."""
+
+import json
+from pathlib import Path
+from typing import Dict, List
+
+import numpy as np
+import pytest
+
+from pipeline.config import PROJECT_ROOT, ParamsError, load_params
+from pipeline.evaluation import report as rp
+
+CLASSES = ["banana", "cake", "eggplant", "cheese"]
+
+
+@pytest.fixture
+def params():
+    return load_params(PROJECT_ROOT, profiles=["test"], overrides=["train.seeds=[0,1]"])
+
+
+def _write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def make_run(root: Path, rng: np.random.Generator, skip_eval=("lstm_c",), skip_mpc=("rnn",)) -> Dict[str, dict]:
+    """Generated metrics and plots in the formats of the evaluate / mpc / preprocess stages."""
+    truth: Dict[str, dict] = {"eval": {}, "mpc": {}, "curve": {}}
+    names = ["rnn", "lstm", "lstm_c", "lstm_lr_c", "const_velocity"]
+    for name in names:
+        if name in skip_eval:
+            continue
+        curve = np.sort(rng.uniform(0.01, 2.0, 4))
+        std = rng.uniform(0, 0.01, 4)
+        test = {"seen": float(rng.uniform(0.1, 1)), "unseen": float(rng.uniform(0.1, 1)), "total": float(rng.uniform(0.1, 1))}
+        m = {"test_mse_h2_mm2": test, "val_mse_by_horizon_mm2": curve.tolist(), "unit": "mm^2",
+             "seeds": [0, 1], "horizon_error": "per block"}
+        rows = ["horizon,horizon_s,mse_mm2" + (",mse_mm2_std" if name != "const_velocity" else "")]
+        for h in range(4):
+            rows.append(f"{h + 1},{0.05 * (h + 1):.2f},{float(curve[h])!r}" + (f",{float(std[h])!r}" if name != "const_velocity" else ""))
+        if name == "const_velocity":
+            m["seeds"] = []
+        else:
+            m["test_mse_h2_mm2_std"] = {k: v / 10 for k, v in test.items()}
+        _write(root / "metrics" / "evaluate" / f"{name}.json", json.dumps(m))
+        _write(root / "plots" / "evaluate" / f"{name}.csv", "\n".join(rows) + "\n")
+        truth["eval"][name] = m
+        truth["curve"][name] = curve
+    for name in ["rnn", "lstm", "lstm_c", "lstm_lr_c", "tracking"]:
+        if name in skip_mpc:
+            continue
+
+        def entry():
+            return {"success_rate": float(rng.uniform()), "mean_cost": float(rng.uniform(0, 5)),
+                    "time_to_cut_s": float(rng.uniform(2, 30)), "saw_amplitude_mm": float(rng.uniform(0, 20)),
+                    "trials": 5}
+
+        m = {"overall": entry(), "classes": {c: entry() for c in CLASSES if not (name == "lstm" and c == "cheese")}}
+        _write(root / "metrics" / "mpc" / f"{name}.json", json.dumps(m))
+        truth["mpc"][name] = m
+        lines = ["class,trial,t,p_y,p_z,f_r_y,f_r_z"]
+        for c in ("cake", "eggplant", "banana"):
+            for trial in (1, 0):
+                for k in range(20):
+                    lines.append(f"{c},{trial},{k * 0.05:.2f},{0.01 * np.sin(k / 3):.5f},{0.04 - 0.002 * k:.4f},1.0,5.0")
+        _write(root / "plots" / "mpc" / name / "trajectories.csv", "\n".join(lines) + "\n")
+    _write(root / "metrics" / "embedding.json", json.dumps({"d1_silhouette": -0.05, "d2_silhouette": 0.31, "trials": 6}))
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(1, 1))
+    fig.savefig(root / "plots" / "embedding.png", metadata={"Software": None})
+    plt.close(fig)
+    _write(root / "data" / "blocks" / "meta.json", json.dumps({"block_size": 10, "splits": {"train": {"trials": 6}}}))
+    return truth
+
+
+def parse_tables(md: str) -> List[List[List[str]]]:
+    """Every markdown table as a list of rows (header first, separator dropped)."""
+    tables, current = [], []
+    for line in md.splitlines():
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if not all(set(c) <= {"-"} for c in cells):
+                current.append(cells)
+        elif current:
+            tables.append(current)
+            current = []
+    if current:
+        tables.append(current)
+    return tables
+
+
+def find_table(md: str, first_header: str, contains: str) -> Dict[str, List[str]]:
+    for t in parse_tables(md):
+        if t[0][0] == first_header and any(contains in h for h in t[0]):
+            return {"header": t[0], **{row[0]: row[1:] for row in t[1:]}}
+    raise AssertionError(f"no table with {first_header!r} / {contains!r}")
+
+
+def num(cell: str) -> float:
+    return float(cell.split("±")[0])
+
+
+def test_tables_carry_the_numbers_of_the_files(tmp_path, params):
+    truth = make_run(tmp_path, np.random.default_rng(0))
+    md = rp.write_report(params, tmp_path, "reports").read_text()
+    labels = {n: m.label for n, m in params.models.items()}
+
+    t2 = find_table(md, "Model", "Seen (mm^2)")
+    for name, m in truth["eval"].items():
+        label = labels.get(name, rp.EVAL_BASELINE[1])
+        row = t2[label]
+        for i, part in enumerate(("seen", "unseen", "total")):
+            assert num(row[i]) == pytest.approx(m["test_mse_h2_mm2"][part], rel=1e-3)
+            if name != "const_velocity":
+                assert float(row[i].split("±")[1]) == pytest.approx(m["test_mse_h2_mm2_std"][part], rel=1e-3)
+            else:
+                assert "±" not in row[i]
+    assert t2[labels["lstm_c"]][:3] == ["not run"] * 3  # missing file: not invented
+    # the order of the rows is the params order, baseline last
+    table_rows = [r[0] for r in [t for t in parse_tables(md) if "Seen (mm^2)" in t[0]][0][1:]]
+    assert table_rows == [labels[n] for n in params.models] + [rp.EVAL_BASELINE[1]]
+
+    curve = find_table(md, "h (blocks)", "(mm^2)")
+    col = curve["header"].index(f"{labels['lstm_lr_c']} (mm^2)") - 1
+    assert [num(curve[str(h)][col]) for h in range(1, 5)] == pytest.approx(truth["curve"]["lstm_lr_c"], rel=1e-3)
+
+    overall = find_table(md, "Model", "trials")
+    cost = find_table(md, "Model", "overall")  # first per-class table: success rate
+    for name, m in truth["mpc"].items():
+        label = labels.get(name, rp.MPC_BASELINE[1])
+        assert num(overall[label][2]) == pytest.approx(m["overall"]["mean_cost"], rel=1e-3)
+        assert num(overall[label][1]) == pytest.approx(m["overall"]["success_rate"], rel=1e-3)
+        for c, v in m["classes"].items():
+            col = cost["header"].index(c + ("*" if c == "cheese" else "")) - 1
+            assert num(cost[label][col]) == pytest.approx(v["success_rate"], rel=1e-3)
+    assert overall[labels["rnn"]] == ["not run"] * 5
+    assert cost[labels["lstm"]][cost["header"].index("cheese*") - 1] == "not run"
+    # per-class tables list the classes in params order, unseen ones marked
+    assert cost["header"][1:] == ["banana", "cake", "eggplant", "cheese*", "overall"]
+
+    emb = find_table(md, "metric", "value")
+    assert num(emb["d1_silhouette"][0]) == pytest.approx(-0.05) and num(emb["d2_silhouette"][0]) == pytest.approx(0.31)
+
+    for f in ("mse_vs_horizon.png", "embedding.png", "sawing_cake.png", "sawing_eggplant.png"):
+        assert (tmp_path / "reports" / f).stat().st_size > 0, f
+    assert (tmp_path / "reports" / "embedding.png").read_bytes() == (tmp_path / "plots" / "embedding.png").read_bytes()
+    assert "`train.seeds`: [0, 1]" in md and "| torch |" in md and "splits.train.trials" in md
+    assert "mm^2" in md
+
+
+def test_same_inputs_give_byte_identical_reports(tmp_path, params):
+    make_run(tmp_path, np.random.default_rng(1))
+    rp.write_report(params, tmp_path, "reports")
+    first = {p.name: p.read_bytes() for p in (tmp_path / "reports").iterdir()}
+    rp.write_report(params, tmp_path, "reports")
+    second = {p.name: p.read_bytes() for p in (tmp_path / "reports").iterdir()}
+    assert first == second and len(first) == 5
+
+
+def test_missing_inputs_are_reported_as_not_run(tmp_path, params):
+    md = rp.write_report(params, tmp_path, "reports").read_text()
+    for what in ("metrics/evaluate: not run", "plots/evaluate: not run", "plots/embedding.png: not run",
+                 "metrics/embedding.json: not run", "metrics/mpc: not run", "cake: not run",
+                 "eggplant: not run", "data/blocks/meta.json: not run"):
+        assert what in md, what
+    assert sorted(p.name for p in (tmp_path / "reports").iterdir()) == ["report.md"]
+    # nothing invented: no result table at all before the run's parameters
+    assert parse_tables(md.split("## Run parameters")[0]) == []
+
+
+def test_bad_inputs_are_refused_naming_the_file(tmp_path, params):
+    make_run(tmp_path, np.random.default_rng(2))
+    (tmp_path / "metrics" / "evaluate" / "lstm.json").write_text("{not json")
+    with pytest.raises(rp.ReportError, match="lstm.json"):
+        rp.write_report(params, tmp_path, "reports")
+    assert not (tmp_path / "reports").exists()  # checked before anything is written
+    make_run(tmp_path, np.random.default_rng(2))
+    (tmp_path / "metrics" / "evaluate" / "rnn.json").write_text(json.dumps({"test_mse_h5_mm2": {}}))
+    with pytest.raises(rp.ReportError, match="test horizon"):
+        rp.write_report(params, tmp_path, "reports")
+    (tmp_path / "metrics" / "evaluate" / "rnn.json").unlink()
+    (tmp_path / "plots" / "mpc" / "lstm" / "trajectories.csv").write_text("class,t\ncake,0\n")
+    with pytest.raises(rp.ReportError, match="trajectories.csv"):
+        rp.write_report(params, tmp_path, "reports")
+    bad = load_params(PROJECT_ROOT, profiles=["test"], overrides=["report.sawing_classes=[tomato]"])
+    with pytest.raises(ParamsError, match="report.sawing_classes"):
+        rp.write_report(bad, tmp_path, "reports")
+
+
+def test_report_reads_what_the_evaluate_stage_writes(tmp_path, params):
+    from conftest import make_blocks_dir
+    from pipeline.evaluation.horizon import evaluate_variant
+
+    blocks = make_blocks_dir(tmp_path / "data", blocks_per_trial=20)
+    m = evaluate_variant(params, "const_velocity", blocks, tmp_path / "models",
+                         tmp_path / "metrics" / "evaluate" / "const_velocity.json",
+                         tmp_path / "plots" / "evaluate" / "const_velocity.csv")
+    md = rp.write_report(params, tmp_path, "reports").read_text()
+    key = f"test_mse_h{params.evaluate.test_horizon}_mm2"
+    row = find_table(md, "Model", "Seen (mm^2)")[rp.EVAL_BASELINE[1]]
+    assert [num(c) for c in row[:3]] == pytest.approx([m[key][p] for p in ("seen", "unseen", "total")], rel=1e-3)
+    curve = find_table(md, "h (blocks)", "(mm^2)")
+    assert [num(curve[str(h)][1]) for h in range(1, params.evaluate.max_horizon + 1)] == pytest.approx(
+        m["val_mse_by_horizon_mm2"], rel=1e-3)
+    assert (tmp_path / "reports" / "mse_vs_horizon.png").exists()

@@ -1,0 +1,114 @@
+"""The force law's pieces, on the pure functions and the ForceLaw with a tabulated section."""
+
+import numpy as np
+import pytest
+
+from pipeline.config import PROJECT_ROOT, MaterialConfig, load_params
+from pipeline.sim.force_law import (
+    ForceLaw, fracture_resistance, push_reduction, slice_push_ratio, stick_slip,
+)
+from pipeline.sim.objects import CrossSection
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return load_params(PROJECT_ROOT, profiles=["test"]).sim
+
+
+def test_fracture_resistance_is_toughness_times_edge_length():
+    assert fracture_resistance(0.05, 0.0, 100.0, 400.0) == pytest.approx(5.0)
+    # Skin on 4 mm of a 50 mm edge.
+    assert fracture_resistance(0.05, 0.004, 100.0, 400.0) == pytest.approx(100 * 0.046 + 400 * 0.004)
+
+
+def test_push_reduction_and_slice_push_ratio():
+    for xi in (0.0, 0.5, 1.0, 3.0):
+        assert push_reduction(xi) == pytest.approx(1.0 / (1.0 + xi * xi))
+    assert slice_push_ratio(0.02, 0.01, 1e-4, 10.0) == pytest.approx(2.0)
+    assert slice_push_ratio(-0.02, 0.01, 1e-4, 10.0) == pytest.approx(2.0)
+    assert slice_push_ratio(0.02, 0.0, 1e-4, 1.5) == pytest.approx(1.5)  # capped
+    assert slice_push_ratio(0.0, 0.0, 1e-4, 1.5) == 0.0
+
+
+def test_stick_slip_static_above_kinetic():
+    normal, mu_s, mu_k, k = 10.0, 0.6, 0.4, 1000.0
+    # Sticking: the spring holds up to mu_s N = 6 N (5.5 mm) ...
+    fy, fz, stick, ay, az = stick_slip(0.0055, 0.0, normal, mu_s, mu_k, k, True, 0.0, 0.0)
+    assert stick and fy == pytest.approx(-5.5) and fz == 0.0
+    # ... beyond it the blade slips and the force drops to mu_k N = 4 N.
+    fy, fz, stick, ay, az = stick_slip(0.0065, 0.0, normal, mu_s, mu_k, k, True, 0.0, 0.0)
+    assert not stick and fy == pytest.approx(-4.0) and ay == pytest.approx(0.0025)
+    # Slipping on: kinetic friction, anchor dragged along.
+    fy, fz, stick, ay, az = stick_slip(0.0100, 0.0, normal, mu_s, mu_k, k, False, ay, az)
+    assert not stick and fy == pytest.approx(-4.0) and ay == pytest.approx(0.006)
+    # Turning back: the spring unloads below mu_k N and the blade sticks again.
+    fy, fz, stick, ay, az = stick_slip(0.0090, 0.0, normal, mu_s, mu_k, k, False, ay, az)
+    assert stick and fy == pytest.approx(-3.0)
+    # No embedded flank, no friction.
+    assert stick_slip(0.01, 0.0, 0.0, mu_s, mu_k, k, True, 0.0, 0.0)[:3] == (0.0, 0.0, False)
+
+
+def test_cross_sections():
+    box = CrossSection.build("box", {"width": 0.05, "height": 0.04}, 0.001)
+    l_mat, l_skin, a = box.lookup(0.02)
+    assert l_mat == pytest.approx(0.05) and l_skin == pytest.approx(0.002)
+    assert box.area == pytest.approx(0.05 * 0.04, rel=1e-3)
+    cyl = CrossSection.build("cylinder", {"width": 0.04, "height": 0.04}, 0.001)
+    assert cyl.lookup(0.02)[0] == pytest.approx(0.04, rel=1e-3)
+    assert cyl.area == pytest.approx(np.pi * 0.02 ** 2, rel=1e-3)
+    shell = CrossSection.build("shell", {"width": 0.07, "height": 0.07, "wall": 0.006}, 0.001)
+    top, mid, bottom = shell.lookup(0.003)[0], shell.lookup(0.035)[0], shell.lookup(0.067)[0]
+    assert mid == pytest.approx(0.012, rel=0.02)  # the two side walls only: the hollow
+    assert top > 2 * mid and bottom > 2 * mid  # the top wall, then the bottom wall
+    with pytest.raises(ValueError, match="shape"):
+        CrossSection.build("sphere", {"width": 0.04, "height": 0.04}, 0.001)
+
+
+def _law(sim, **material):
+    m = MaterialConfig(**material)
+    section = CrossSection.build("box", {"width": 0.05, "height": 0.04}, m.skin_thickness)
+    return ForceLaw(sim, m, section, top_z=0.06, board_z=0.02)
+
+
+def test_indentation_then_fracture_at_toughness_times_edge(sim):
+    law = _law(sim, flesh_toughness=100.0, skin_toughness=100.0, skin_thickness=0.0, stiffness=1e6,
+               mu_static=0.0, mu_kinetic=0.0, flank_pressure=0.0, damping=0.0)
+    k = 1e6 * sim.indent_factor * 0.05
+    # Elastic: 0.5 mm into the top, no fracture yet.
+    _, fz = law(0.0, 0.06 - 0.0005, 0.0, -0.002)
+    assert fz == pytest.approx(k * 0.0005) and law.state.front == 0.0
+    # Push on: the force saturates at toughness x edge length and the front advances.
+    for depth in np.linspace(0.0005, 0.02, 50):
+        _, fz = law(0.0, 0.06 - depth, 0.0, -0.002)
+    assert fz == pytest.approx(100.0 * 0.05)
+    assert law.state.front == pytest.approx(0.02 - 5.0 / k)
+
+
+def test_slicing_lowers_the_push_force(sim):
+    kw = dict(flesh_toughness=100.0, skin_toughness=100.0, skin_thickness=0.0, stiffness=1e6,
+              mu_static=0.0, mu_kinetic=0.0, flank_pressure=0.0, damping=0.0)
+    forces = []
+    for vy in (0.0, 0.002):  # xi = 0 and xi = 1 (below the cap)
+        law = _law(sim, **kw)
+        for depth in np.linspace(0.0005, 0.02, 400):
+            _, fz = law(0.0, 0.06 - depth, vy, -0.002)
+        forces.append(fz)
+    assert forces[1] / forces[0] == pytest.approx(0.5, rel=0.02)
+
+
+def test_flank_friction_grows_with_depth_and_board_stops(sim):
+    law = _law(sim, flesh_toughness=1.0, skin_toughness=1.0, skin_thickness=0.0, stiffness=1e6,
+               mu_static=0.6, mu_kinetic=0.4, flank_pressure=1000.0, damping=0.0)
+    pulls = []
+    for depth in (0.01, 0.03):
+        law.set_state((depth, False, 0.0, 0.06 - depth, 0.0, 0.0))
+        _, fz = law(0.0, 0.06 - depth + 0.005, 0.0, 0.002)  # pulled back up 5 mm: slides
+        pulls.append(fz)
+    # Kinetic friction mu_k 2 p A (A: the slot the blade is still in) opposes the pull, larger deeper.
+    assert pulls[0] == pytest.approx(-0.4 * 2 * 1000 * 0.05 * 0.005, rel=0.02)
+    assert pulls[1] < pulls[0] < 0
+    board = ForceLaw(sim, MaterialConfig(), CrossSection.build("box", {"width": 0.05, "height": 0.04}, 0.001),
+                     top_z=0.06, board_z=0.02)
+    board.set_state((0.04, False, 0.0, 0.0, 0.0, 0.0))
+    _, fz = board(0.0, 0.019, 0.0, 0.0)
+    assert fz == pytest.approx(sim.board_stiffness * 0.001, rel=0.05)

@@ -1,0 +1,119 @@
+"""train_variant: outputs, determinism, resume from the cache checkpoint, learning, and the
+``train`` stage script."""
+
+import csv
+import os
+import subprocess
+import sys
+
+import lightning.pytorch as pl
+import numpy as np
+import pytest
+import torch
+
+from conftest import make_blocks_dir
+from pipeline.config import PROJECT_ROOT, load_params, write_profiled_params
+from pipeline.models import load_model, rollout
+from pipeline.models.train import CURVE_COLUMNS, TrainingInterrupted, train_variant
+from pipeline.data.datasets import BlockWindows
+
+
+@pytest.fixture
+def params():
+    return load_params(PROJECT_ROOT, profiles=["test"])  # horizon 2: 2 epochs per variant
+
+
+class StopAfter(pl.Callback):
+    def __init__(self, epochs: int) -> None:
+        self.epochs = epochs
+
+    def on_train_epoch_end(self, trainer, pl_module):
+        if trainer.current_epoch + 1 >= self.epochs:
+            trainer.should_stop = True
+
+
+def _curve(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_outputs_and_determinism(tmp_path, blocks_dir, params):
+    a = train_variant(params, "lstm_lr_c", blocks_dir, tmp_path / "a", seed=0, cache_dir=tmp_path / "cache")
+    b = train_variant(params, "lstm_lr_c", blocks_dir, tmp_path / "b", seed=0, cache_dir=tmp_path / "cache")
+    assert a["curve"] == b["curve"] and a["val_loss"] == b["val_loss"]
+    c = train_variant(params, "lstm_lr_c", blocks_dir, tmp_path / "c", seed=1, cache_dir=tmp_path / "cache")
+    assert c["val_loss"] != a["val_loss"]
+    rows = _curve(tmp_path / "a" / "curve.csv")
+    assert tuple(rows[0]) == CURVE_COLUMNS
+    assert [int(r["horizon"]) for r in rows] == [1, 2]
+    assert [float(r["lr"]) for r in rows] == pytest.approx([1e-4, 5e-5])
+    assert a["epochs"] == 2 and a["val_loss"] == pytest.approx(float(rows[-1]["val_loss_h"]))
+    model, info = load_model(tmp_path / "a")
+    assert (info["name"], info["label"], info["seed"], info["arch"], info["history_blocks"]) == (
+        "lstm_lr_c", "LSTM-lr-c", 0, "lstm", params.preprocess.history_blocks)
+    # the saved model reproduces the reported validation loss at train.horizon
+    val = BlockWindows(blocks_dir / "val.npz", params.preprocess.history_blocks, params.train.horizon)
+    h, f, _ = val[list(range(len(val)))]
+    with torch.inference_mode():
+        mse = ((rollout(model, h, f[..., 6:9]) - f[..., :3]) ** 2).mean()
+    assert float(mse) == pytest.approx(a["val_loss"], rel=1e-4)
+    assert not list((tmp_path / "cache").rglob("*.ckpt"))  # finished runs clean their checkpoint
+
+
+def test_resume_matches_uninterrupted(tmp_path, blocks_dir, params):
+    cache = tmp_path / "cache"
+    full = train_variant(params, "rnn", blocks_dir, tmp_path / "full", seed=0, cache_dir=cache)
+    with pytest.raises(TrainingInterrupted, match="epoch 1 of 3"):
+        train_variant(params, "rnn", blocks_dir, tmp_path / "part", seed=0, callbacks=[StopAfter(1)], cache_dir=cache)
+    assert len(list(cache.rglob("last.ckpt"))) == 1 and not (tmp_path / "part" / "model.pt").exists()
+    resumed = train_variant(params, "rnn", blocks_dir, tmp_path / "part", seed=0, cache_dir=cache)
+    assert resumed["resumed"] and not full["resumed"]
+    assert resumed["curve"] == full["curve"]
+    a, _ = load_model(tmp_path / "full")
+    b, _ = load_model(tmp_path / "part")
+    for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values()):
+        torch.testing.assert_close(va, vb, msg=k)
+
+
+def test_changed_params_do_not_resume(tmp_path, blocks_dir, params):
+    cache = tmp_path / "cache"
+    with pytest.raises(TrainingInterrupted):
+        train_variant(params, "lstm", blocks_dir, tmp_path / "m", seed=0, callbacks=[StopAfter(1)], cache_dir=cache)
+    other = load_params(PROJECT_ROOT, profiles=["test"], overrides=["models.lstm.lr=0.001"])
+    assert not train_variant(other, "lstm", blocks_dir, tmp_path / "m", seed=0, cache_dir=cache)["resumed"]
+    assert not train_variant(params, "lstm", blocks_dir, tmp_path / "m", seed=0, cache_dir=cache,
+                             resume=False)["resumed"]
+
+
+def test_training_reduces_the_multistep_error(tmp_path, blocks_dir):
+    p = load_params(PROJECT_ROOT, profiles=["test"], overrides=[
+        "models.lstm.lr=0.003", "train.final_epochs=8", "train.batch_size=16"])
+    r = train_variant(p, "lstm", blocks_dir, tmp_path / "m", seed=0, cache_dir=tmp_path / "cache")
+    curve = r["curve"]
+    assert curve[-1]["train_loss"] < 0.5 * curve[0]["train_loss"], curve
+    # better than predicting the mean displacement (0 in normalised units)
+    val = np.load(blocks_dir / "val.npz")["blocks"]
+    assert min(row["val_loss_h"] for row in curve) < 0.6 * float((val[..., :3] ** 2).mean()), curve
+
+
+def test_bad_inputs_name_the_key_or_file(tmp_path, blocks_dir, params):
+    with pytest.raises(KeyError, match="models.gru"):
+        train_variant(params, "gru", blocks_dir, tmp_path / "m", seed=0)
+    with pytest.raises(FileNotFoundError, match="train.npz"):
+        train_variant(params, "lstm", tmp_path / "nothing", tmp_path / "m", seed=0)
+    short = make_blocks_dir(tmp_path / "short", blocks_per_trial=4, block_size=10)
+    with pytest.raises(ValueError, match="no window"):
+        train_variant(params, "lstm", short, tmp_path / "m", seed=0, cache_dir=tmp_path / "cache")
+
+
+def test_stage_script(tmp_path):
+    write_profiled_params(PROJECT_ROOT, ["test"], tmp_path / "params.yaml")
+    make_blocks_dir(tmp_path / "data")
+    env = dict(os.environ, PYTHONPATH=str(PROJECT_ROOT))
+    proc = subprocess.run([sys.executable, str(PROJECT_ROOT / "stages" / "train.py"), "lstm_c"],
+                          cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (tmp_path / "models" / "lstm_c" / "seed0" / "model.pt").exists()
+    rows = _curve(tmp_path / "plots" / "train" / "lstm_c.csv")
+    assert [int(r["epoch"]) for r in rows] == [0, 1]
+    assert "val_loss" in proc.stdout and not list((tmp_path / ".cache").rglob("*.ckpt"))
