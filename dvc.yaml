@@ -44,6 +44,8 @@ stages:
       - data/trials
     params:
       - preprocess
+      - seed                 # t-SNE random_state, recordings' train/val draw
+      - sim.control_hz       # every trial must be sampled at the control period
     outs:
       - data/blocks
       - plots/embedding.png
@@ -59,11 +61,13 @@ stages:
         - pipeline/config.py
         - pipeline/models
         - pipeline/data/datasets.py
+        - pipeline/data/blocks.py
         - data/blocks
       params:
         - models.${key}
         - train
         - preprocess.history_blocks
+        - preprocess.block_size
       outs:
         - models/${key}
       plots:

@@ -20,7 +20,7 @@ sim:
   board_thickness: 0.02
   # force law constants shared by all classes (docs/materials.md)
   indent_factor: 0.02        # kappa: indentation stiffness = E kappa L_edge
-  xi_max: 1.5                # cap on the slice/push ratio
+  xi_max: 1.0                # cap on the slice/push ratio
   push_speed_floor: 1.0e-4   # m/s
   stick_stiffness: 3000.0    # N/m stick spring of the flank friction
   slice_filter_s: 0.05       # s: xi from the edge velocity low-passed over this time
@@ -49,7 +49,7 @@ classes:
     material: {flesh_toughness: 20.0, skin_toughness: 120.0, skin_thickness: 0.002, stiffness: 1.0e5,
                mu_static: 0.35, mu_kinetic: 0.25, flank_pressure: 800.0, damping: 2.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.005, 0.005, 0.005], descent_rate: 0.003, saw_amplitude: 0.010, saw_frequency: 0.4}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.005, 0.005, 0.005], descent_rate: 0.0025, saw_amplitude: 0.010, saw_frequency: 0.4}
       object_jitter: 0.2
     trials: {train: 6, val: 3, test_repetitions: 2}
   pepper:
@@ -69,7 +69,7 @@ classes:
     material: {flesh_toughness: 125.0, skin_toughness: 450.0, skin_thickness: 0.0015, stiffness: 2.5e6,
                mu_static: 0.5, mu_kinetic: 0.35, flank_pressure: 2500.0, damping: 5.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.0025, saw_amplitude: 0.015, saw_frequency: 0.5}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.0022, saw_amplitude: 0.015, saw_frequency: 0.5}
       object_jitter: 0.2
     trials: {train: 6, val: 3, test_repetitions: 2}
   cake:
@@ -79,14 +79,14 @@ classes:
     material: {flesh_toughness: 8.0, skin_toughness: 15.0, skin_thickness: 0.002, stiffness: 5.0e3,
                mu_static: 0.15, mu_kinetic: 0.12, flank_pressure: 100.0, damping: 1.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.006, 0.006, 0.006], descent_rate: 0.004, saw_amplitude: 0.005, saw_frequency: 0.2}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.006, 0.006, 0.006], descent_rate: 0.0035, saw_amplitude: 0.005, saw_frequency: 0.2}
       object_jitter: 0.2
     trials: {train: 6, val: 2, test_repetitions: 2}
   eggplant:
     split: seen
     shape: cylinder
     size: {width: [0.055, 0.070], height: [0.055, 0.070], length: [0.15, 0.20], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 110.0, skin_toughness: 600.0, skin_thickness: 0.0015, stiffness: 1.5e6,
+    material: {flesh_toughness: 110.0, skin_toughness: 450.0, skin_thickness: 0.0015, stiffness: 1.5e6,
                mu_static: 0.9, mu_kinetic: 0.5, flank_pressure: 2000.0, damping: 8.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.0025, saw_amplitude: 0.020, saw_frequency: 0.7}
@@ -99,7 +99,7 @@ classes:
     material: {flesh_toughness: 100.0, skin_toughness: 350.0, skin_thickness: 0.001, stiffness: 2.0e6,
                mu_static: 0.55, mu_kinetic: 0.4, flank_pressure: 2500.0, damping: 5.0}
     gains:
-      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.0025, saw_amplitude: 0.015, saw_frequency: 0.5}
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.0022, saw_amplitude: 0.015, saw_frequency: 0.5}
       object_jitter: 0.2
     trials: {train: 5, val: 2, test_repetitions: 0}
   cheese:
@@ -126,7 +126,7 @@ classes:
     split: unseen
     shape: cylinder
     size: {width: [0.050, 0.060], height: [0.050, 0.060], length: [0.06, 0.08], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 40.0, skin_toughness: 600.0, skin_thickness: 0.003, stiffness: 8.0e5,
+    material: {flesh_toughness: 40.0, skin_toughness: 400.0, skin_thickness: 0.003, stiffness: 8.0e5,
                mu_static: 0.7, mu_kinetic: 0.45, flank_pressure: 2000.0, damping: 5.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.002, saw_amplitude: 0.020, saw_frequency: 0.7}
@@ -147,7 +147,7 @@ preprocess:
     perplexity: 30.0
     n_iter: 3000
     sequence_blocks: 5
-    max_points: 3000
+    max_points: 1000         # sequences embedded (deterministic subsample); t-SNE cost ~N log N
 
 models:                      # one train/evaluate/mpc stage per variant; the paper's hyper-parameters
   rnn:
@@ -183,7 +183,7 @@ train:
   horizon: 5                 # H in blocks
   epochs_per_horizon: 10
   final_epochs: 20
-  batch_size: 64
+  batch_size: 64             # ~2 s per paper-size epoch; larger batches learn less at lr 1e-4 (docs/models.md)
   num_threads: 1
   max_train_samples: 0
 

@@ -58,7 +58,9 @@ class MaterialConfig:
     Toughness is fracture energy per area (J/m^2 = N/m): the fracture front advances when
     the push force exceeds toughness x engaged edge length (reduced by 1/(1+xi^2) when
     slicing).  ``stiffness`` is Young's modulus (Pa) of the elastic indentation before
-    fracture.  Flank friction is Coulomb with a normal pressure that grows with depth.
+    fracture (indentation stiffness E x ``sim.indent_factor`` x edge length).  Flank
+    friction is Coulomb (static/kinetic) with normal force 2 x ``flank_pressure`` x the
+    slot's area, so it grows with depth.  See pipeline/sim/force_law.py, docs/materials.md.
     """
 
     flesh_toughness: float = _f(100.0, gt=0)
@@ -67,8 +69,8 @@ class MaterialConfig:
     stiffness: float = _f(1.0e6, gt=0)
     mu_static: float = _f(0.6, ge=0)
     mu_kinetic: float = _f(0.4, ge=0)
-    flank_pressure: float = _f(2000.0, ge=0)  # Pa of normal pressure on the flanks per m of depth... see sim docs
-    damping: float = _f(5.0, ge=0)  # N s/m viscous resistance of the flesh
+    flank_pressure: float = _f(2000.0, ge=0)  # Pa, the flesh's normal pressure on each flank of the slot
+    damping: float = _f(5.0, ge=0)  # N s/m viscous resistance of the flesh while embedded
 
 
 @dataclass
@@ -172,11 +174,15 @@ class RecordingsConfig:
 
 @dataclass
 class EmbeddingConfig:
+    """The paper's Fig. 2 t-SNE (pipeline.evaluation.embedding): ``trials`` training trials,
+    sequences of ``sequence_blocks`` blocks, at most ``max_points`` of them (t-SNE time
+    grows ~N log N per iteration: 1000 points x 3000 iterations x 2 datasets ~ 30 s)."""
+
     trials: int = _f(24, ge=2)
     perplexity: float = _f(30.0, gt=0)
-    n_iter: int = _f(3000, ge=250)
+    n_iter: int = _f(3000, ge=250)  # sklearn's TSNE max_iter
     sequence_blocks: int = _f(5, ge=1)
-    max_points: int = _f(3000, ge=10)
+    max_points: int = _f(1000, ge=10)
 
 
 @dataclass
@@ -382,8 +388,11 @@ def _check_rules(p: Params) -> None:
     if not p.models:
         raise ParamsError("models: no model variant is configured")
     for name, m in p.models.items():
-        if m.arch == "rnn" and not m.stages:
-            raise ParamsError(f"models.{name}.stages: an rnn needs its training stages")
+        if m.arch == "rnn" and len(m.stages) != 3:
+            raise ParamsError(f"models.{name}.stages: an rnn needs its 3 training stages "
+                              f"(encoding, transition, end to end), got {len(m.stages)}")
+        if m.arch == "rnn" and not any(s.epochs for s in m.stages):
+            raise ParamsError(f"models.{name}.stages: every stage has 0 epochs; nothing to train")
         if m.gamma is not None and not m.curriculum:
             raise ParamsError(f"models.{name}.gamma: learning-rate decay needs curriculum: true")
     if p.evaluate.max_horizon > p.preprocess.max_horizon:

@@ -160,3 +160,5 @@ def test_missing_inputs_are_named(params, tmp_path):
         run_closed_loop(params, "mpc", model_dir, classes=["cake"], trials_per_class=1, stats_path=stats)
     with pytest.raises(ValueError, match="controller"):
         run_closed_loop(params, "pid", None, classes=["cake"], trials_per_class=1)
+    with pytest.raises(ValueError, match="mpc.oracle"):
+        run_mpc_stage(params, "oracle", controller="oracle", root=tmp_path)

@@ -11,6 +11,9 @@ from torch.utils.data import DataLoader, TensorDataset
 from pipeline.config import PROJECT_ROOT, load_params
 from pipeline.models.curriculum import Curriculum, Phase, ScheduleError, curriculum_phases, phases_for
 
+# Lightning 2.6 itself triggers a torch deprecation warning inside fit
+pytestmark = pytest.mark.filterwarnings("ignore:.*LeafSpec")
+
 
 class Groups(torch.nn.Module):
     def __init__(self) -> None:
@@ -106,3 +109,17 @@ def test_variant_schedules_from_params():
     bad = dataclasses.replace(p.models["rnn"], stages=p.models["rnn"].stages[:2])
     with pytest.raises(ScheduleError, match="stages"):
         phases_for(bad, tc)
+
+
+def test_params_reject_bad_rnn_stages():
+    from pipeline.config import ParamsError
+
+    with pytest.raises(ParamsError, match="models.rnn.stages: an rnn needs its 3 training stages"):
+        load_params(PROJECT_ROOT, overrides=["models.rnn.stages=[]"])
+    from omegaconf import OmegaConf
+
+    from pipeline.config import params_from_layers
+
+    zero = {"models": {"rnn": {"stages": [{"lr": 1e-4, "weight_decay": 0.0, "epochs": 0}] * 3}}}
+    with pytest.raises(ParamsError, match="models.rnn.stages: every stage has 0 epochs"):
+        params_from_layers([OmegaConf.load(PROJECT_ROOT / "params.yaml"), zero])

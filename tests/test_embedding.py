@@ -76,5 +76,7 @@ def test_one_training_class_falls_back_to_all_splits(cfg, tmp_path):
     test = _split(names=["potato"], trials_per_class=3, seed=1)
     m = embed_d1_d2(train, cfg, seed=0, plot_path=tmp_path / "e.png", others=[test])
     assert m["data"] == "all splits" and m["classes"] == 2
+    # the same data and seed give the same metrics (a DVC metric must repeat exactly)
+    assert embed_d1_d2(train, cfg, seed=0, plot_path=tmp_path / "e2.png", others=[test]) == m
     with pytest.raises(EmbeddingError, match="two classes"):
         embed_d1_d2(train, cfg, seed=0, plot_path=tmp_path / "f.png")

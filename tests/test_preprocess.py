@@ -143,6 +143,12 @@ def test_nan_in_a_trial_is_an_error_naming_it(params, tmp_path):
         preprocess(params, tmp_path / "trials", tmp_path / "blocks")
     # the previous output is untouched
     assert [p.name for p in (tmp_path / "blocks").iterdir()] == ["previous.txt"]
+    # a successful run replaces the whole directory (no stale files), leaving no temporaries
+    trials[3].f_s[123, 2] = 0.0
+    _write(tmp_path / "trials", trials)
+    preprocess(params, tmp_path / "trials", tmp_path / "blocks")
+    assert "previous.txt" not in {p.name for p in (tmp_path / "blocks").iterdir()}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocks", "trials"]
 
 
 def test_missing_or_unreadable_file_is_an_error_naming_it(params, tmp_path):

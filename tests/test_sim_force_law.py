@@ -107,7 +107,7 @@ def test_flank_friction_grows_with_depth_and_board_stops(sim):
     # Kinetic friction mu_k 2 p A (A: the slot the blade is still in) opposes the pull, larger deeper.
     assert pulls[0] == pytest.approx(-0.4 * 2 * 1000 * 0.05 * 0.005, rel=0.02)
     assert pulls[1] < pulls[0] < 0
-    board = ForceLaw(sim, MaterialConfig(), CrossSection.build("box", {"width": 0.05, "height": 0.04}, 0.001),
+    board = ForceLaw(sim, MaterialConfig(flank_pressure=0.0), CrossSection.build("box", {"width": 0.05, "height": 0.04}, 0.001),
                      top_z=0.06, board_z=0.02)
     board.set_state((0.04, False, 0.0, 0.0, 0.0, 0.0))
     _, fz = board(0.0, 0.019, 0.0, 0.0)

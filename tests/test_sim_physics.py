@@ -30,7 +30,7 @@ def test_free_space_reads_noise_only(params, env):
     start = obs.p.copy()
     forces = []
     for k in range(300):  # 1.5 s: down at 5 mm/s while sawing along Y at 3 cm/s peak
-        u = np.array([0.0, 0.03 * np.cos(2 * np.pi * k / 200), -0.005])
+        u = np.array([0.0, 0.03 * np.sin(2 * np.pi * k / 200), -0.005 * min(1.0, k / 20)])
         obs = env.step(u)
         forces.append(obs.f_s)
         assert not obs.done
@@ -38,7 +38,7 @@ def test_free_space_reads_noise_only(params, env):
     noise = params.sim.sensor_noise_n
     assert np.abs(f).max() < 8 * noise + 0.1  # weight tared, inertia tiny
     assert abs(f[:, 2].mean()) < 3 * noise
-    assert start[2] - obs.p[2] == pytest.approx(0.0075, abs=5e-4)  # the arm follows the command
+    assert start[2] - obs.p[2] == pytest.approx(0.0075 - 0.005 * 0.05, abs=5e-4)  # the arm follows the command
     assert obs.p[2] > env.object_top_z
 
 

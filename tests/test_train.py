@@ -13,8 +13,8 @@ import torch
 
 from conftest import make_blocks_dir
 from pipeline.config import PROJECT_ROOT, load_params, write_profiled_params
-from pipeline.models import load_model, rollout
-from pipeline.models.train import CURVE_COLUMNS, TrainingInterrupted, train_variant
+from pipeline.models import list_seeds, load_model, rollout
+from pipeline.models.train import CURVE_COLUMNS, TrainingInterrupted, train_seeds, train_variant
 from pipeline.data.datasets import BlockWindows
 
 
@@ -106,6 +106,19 @@ def test_bad_inputs_name_the_key_or_file(tmp_path, blocks_dir, params):
         train_variant(params, "lstm", short, tmp_path / "m", seed=0, cache_dir=tmp_path / "cache")
 
 
+def test_train_seeds_layout(tmp_path, blocks_dir):
+    p = load_params(PROJECT_ROOT, profiles=["test"], overrides=["train.seeds=[2,0]"])
+    results = train_seeds(p, "lstm", blocks_dir, tmp_path / "models" / "lstm", tmp_path / "plot.csv")
+    assert sorted(results) == [0, 2]
+    assert list_seeds(tmp_path / "models" / "lstm") == [0, 2]
+    # the plot is the first listed seed's curve
+    assert _curve(tmp_path / "plot.csv") == _curve(tmp_path / "models" / "lstm" / "seed2" / "curve.csv")
+    with pytest.raises(ValueError, match="train.seeds"):
+        train_seeds(load_params(PROJECT_ROOT, profiles=["test"], overrides=["train.seeds=[1,1]"]),
+                    "lstm", blocks_dir, tmp_path / "x", tmp_path / "x.csv")
+
+
+@pytest.mark.slow
 def test_stage_script(tmp_path):
     write_profiled_params(PROJECT_ROOT, ["test"], tmp_path / "params.yaml")
     make_blocks_dir(tmp_path / "data")

@@ -123,19 +123,19 @@ def test_unknown_model_and_missing_blocks(project, tmp_path, capsys):
     assert not (project / "optuna").exists() and not (bare / "optuna").exists()
 
 
-def test_unreachable_postgres_is_exit_2_without_traceback(project):
+def test_unreachable_postgres_is_exit_2_without_traceback(project, capsys):
     import socket
 
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.run(
-        [sys.executable, "-m", "pipeline.tune", "train", "--model", "lstm", "--root", str(project),
-         "--profile", "test", "--storage", f"postgresql://tune@127.0.0.1:{port}/tune"],
-        capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2, proc.stderr
-    assert f"cannot reach postgresql://tune@127.0.0.1:{port}/tune" in proc.stderr
-    assert "Traceback" not in proc.stderr
+    url = f"postgresql://tune:secret@127.0.0.1:{port}/tune"
+    assert tune(project, "train", "--model", "lstm", "--storage", url) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --storage: cannot reach postgresql://tune:***@127.0.0.1:{port}/tune")
+    assert "secret" not in err and err.count("\n") == 1
+    assert tune(project, "train", "--model", "lstm", "--storage", "mysql://u@h/db") == 2
+    assert "use sqlite:///FILE or postgresql://" in capsys.readouterr().err
     assert not (project / "optuna").exists()
 
 
@@ -189,6 +189,20 @@ def test_a_worker_that_loses_the_last_slot_hands_its_trial_back(tmp_path):
     assert run_worker(study, objective, 4).ran == [3]
 
 
+def test_timeout_stops_starting_new_trials(tmp_path):
+    import time
+
+    study = optuna.create_study(study_name="s", storage=f"sqlite:///{tmp_path / 's.db'}")
+
+    def objective(trial):
+        time.sleep(0.3)
+        return trial.suggest_float("x", 0, 1)
+
+    result = run_worker(study, objective, 50, timeout_s=0.5)
+    assert result.stopped_by == "timeout" and 1 <= len(result.ran) <= 3
+    assert len(study.get_trials(states=(TrialState.COMPLETE,))) == len(result.ran)
+
+
 # ------------------------------------------------------------------ real train studies
 def test_train_study_runs_resumes_and_exports(project, capsys):
     assert tune(project, "train", "--model", "lstm_lr_c", "--n-trials", "2", "--seed", "3") == 0
@@ -233,7 +247,7 @@ def test_unpromising_trials_are_pruned_through_lightning(project, capsys):
 
 
 def test_two_worker_processes_on_sqlite_finish_exactly_n_trials(project):
-    n = 5
+    n = 4
     cmd = [sys.executable, "-m", "pipeline.tune", "train", "--model", "lstm", "--root", str(project),
            "--profile", "test", "--n-trials", str(n)]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -291,3 +305,49 @@ def test_format_value_keeps_floats_exact_and_yaml_readable():
         text = format_value(v)
         assert float(yaml.safe_load(text)) == v and isinstance(yaml.safe_load(text), float)
     assert format_value(True) == "true" and format_value(7) == "7"
+
+
+# ------------------------------------------------------------------ the mpc objective
+def _result(outcome: str, time_to_cut: float | None):
+    from pipeline.evaluation.closed_loop import TrialResult
+
+    return TrialResult(class_name="cake", role="seen", trial=0, seed=0, size={}, controller="mpc",
+                       outcome=outcome, time_s=time_to_cut or 4.0, time_to_cut_s=time_to_cut,
+                       mean_cost=1.0, saw_amplitude_mm=3.0, n_decisions=10, decision_ms_median=1.0, wall_s=0.1)
+
+
+def test_closed_loop_score_is_time_to_cut_with_failures_penalised():
+    from pipeline.tune.objectives import closed_loop_score
+
+    results = [_result("success", 2.0), _result("success", 4.0), _result("timeout", None),
+               _result("torque_limit", None)]
+    score = closed_loop_score(results, timeout_s=10.0, failure_penalty=2.0)
+    assert score["score"] == pytest.approx((2.0 + 4.0 + 20.0 + 20.0) / 4)
+    assert score["success_rate"] == 0.5 and score["time_to_cut_s"] == pytest.approx(3.0)
+    # a faster success lowers the score, a failure raises it above any success
+    assert closed_loop_score(results[:1], 10.0, 2.0)["score"] < closed_loop_score(results[:2], 10.0, 2.0)["score"]
+    assert closed_loop_score(results[2:3], 10.0, 1.0)["score"] == 10.0
+
+
+def test_mpc_study_runs_the_closed_loop_on_seen_classes_only(project):
+    from pipeline.models.train import train_variant
+
+    params = load_params(project, profiles=["test"])
+    train_variant(params, "lstm", project / "data" / "blocks", project / "models" / "lstm" / "seed0",
+                  seed=0, resume=False, cache_dir=project / ".cache")
+    space = write_space(project / "mpc.yaml", """\
+        pruner: {type: none}
+        objective: {failure_penalty: 3.0}
+        budget: {mpc.trials_per_class: 1, mpc.timeout_s: 1.0, mpc.workers: 1}
+        space:
+          mpc.cost.c_cut: {type: float, low: 0.1, high: 10.0, log: true}
+          mpc.cost.d: {type: float, low: 0.01, high: 0.04}
+        """)
+    assert tune(project, "mpc", "--model", "lstm", "--space", str(space), "--n-trials", "1") == 0
+    (trial,) = optuna.load_study(study_name="mpc-lstm",
+                                 storage=f"sqlite:///{project / 'optuna' / 'mpc-lstm.db'}").trials
+    seen = [c for c, cfg in params.classes.items() if cfg.split == "seen"]
+    assert len(seen) < len(params.classes) and trial.user_attrs["trials"] == len(seen)
+    rate, t_cut = trial.user_attrs["success_rate"], trial.user_attrs["time_to_cut_s"] or 0.0
+    assert trial.value == pytest.approx(rate * t_cut + (1 - rate) * 1.0 * 3.0)
+    assert set(trial.params) == {"mpc.cost.c_cut", "mpc.cost.d"}

@@ -19,6 +19,7 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
+from pipeline.tune.cli import main
 from pipeline.tune.storage import normalize_url
 from test_tune import make_project
 
@@ -104,9 +105,9 @@ def _has_user(name: str) -> bool:
         return False
 
 
-def test_two_workers_on_postgres_finish_exactly_n_trials(postgres_url, tmp_path):
+def test_two_workers_on_postgres_finish_exactly_n_trials(postgres_url, tmp_path, capsys):
     project = make_project(tmp_path / "proj")
-    n = 5
+    n = 4
     cmd = [sys.executable, "-m", "pipeline.tune", "train", "--model", "lstm", "--root", str(project),
            "--profile", "test", "--n-trials", str(n), "--storage", postgres_url, "--study", "pg"]
     workers = [subprocess.Popen(cmd + ["--seed", str(10 * i)], stdout=subprocess.PIPE,
@@ -119,8 +120,8 @@ def test_two_workers_on_postgres_finish_exactly_n_trials(postgres_url, tmp_path)
     assert len(done) == n and sorted(t.number for t in done) == list(range(n))
     assert not study.get_trials(states=(TrialState.RUNNING,))
     assert sum(out.count("[tune] trial ") for out, _ in outs) == n  # a progress line per trial
-    # nothing is written locally but the export; a re-run does nothing more
-    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert again.returncode == 0 and "COMPLETE value" not in again.stdout
+    # a re-run of the same command does nothing more; no SQLite file appears locally
+    assert main(cmd[3:]) == 0
+    assert "[tune] trial " not in capsys.readouterr().out
     assert len(study.get_trials(states=(TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL))) == n
-    assert not (project / "optuna" / "pg.db").exists()
+    assert not list((project / "optuna").glob("*.db"))

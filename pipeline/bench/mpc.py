@@ -196,5 +196,6 @@ def describe(r: Dict[str, float]) -> str:
         f"   pytorch_mppi {r['pytorch_mppi_ms_1000x5']:.3f} ms",
         f"  ratio ours/pytorch_mppi (MPPI, same model and cost): {r['ratio_to_pytorch_mppi']:.2f} at 25 x 5, "
         f"{r['ratio_to_pytorch_mppi_1000x5']:.2f} at 1000 x 5",
-        f"  peer vs shared rollout, max |Δp|: {r['peer_max_abs_diff_m_25x5']:.2e} m; real-time budget {r['budget_ms']:.0f} ms",
+        f"  peer vs shared rollout, max |Δp|: {r['peer_max_abs_diff_m_25x5']:.2e} m; "
+        f"real-time budget {r['budget_ms']:.0f} ms",
     ])

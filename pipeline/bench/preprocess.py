@@ -98,9 +98,11 @@ def run(args: argparse.Namespace) -> Dict:
         if not args.no_embedding:
             from pipeline.evaluation.embedding import embed_d1_d2
 
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             emb = embed_d1_d2(res.splits["train"], params.preprocess.embedding, params.seed, root / "emb.png")
-            out.update(embedding_seconds=time.perf_counter() - t0, embedding_points=emb["points"],
+            # CPU time too: on a busy machine the wall time mostly measures the other jobs
+            out.update(embedding_seconds=time.perf_counter() - t0, embedding_cpu_s=time.process_time() - c0,
+                       embedding_points=emb["points"],
                        d1_silhouette=emb["d1_silhouette"], d2_silhouette=emb["d2_silhouette"])
     return out
 
@@ -110,5 +112,6 @@ def describe(r: Dict) -> str:
              f"{r['seconds']:.2f} s ({r['steps_per_s']:.0f} steps/s)"]
     if "embedding_seconds" in r:
         lines.append(f"embedding: {r['embedding_points']} sequences, D1 + D2 t-SNE in {r['embedding_seconds']:.1f} s "
+                     f"({r['embedding_cpu_s']:.1f} s CPU) "
                      f"(silhouette D1 {r['d1_silhouette']:.3f}, D2 {r['d2_silhouette']:.3f})")
     return "\n".join(lines)

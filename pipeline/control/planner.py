@@ -174,8 +174,8 @@ def score_in_simulator(env, candidates: torch.Tensor, run_block: BlockRunner, co
         candidates: ``K x H x 2`` reference forces (N).
         run_block: ``run_block(h, f_yz)`` executes block ``h`` of a candidate with the
             reference force ``f_yz`` (Y, Z) from the env's current state (``h == 0``: a
-            new candidate, from the restored state) and returns its ``M x 3`` positions; ``None`` when the trial failed
-            (torque limit, non-finite state).  When the knife reaches the board early the
+            new candidate, from the restored state) and returns its ``M x 3`` positions;
+            ``None`` when the trial failed (torque limit, non-finite state).  When the knife reaches the board early the
             runner pads with the last position (the knife rests on the board).
         cost: the same cost as the model-based planners, over absolute positions.
 

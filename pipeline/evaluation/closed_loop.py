@@ -31,6 +31,7 @@ import csv
 import json
 import multiprocessing as mp
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -110,7 +111,8 @@ def plan_trials(params: Params, classes: Optional[Sequence[str]] = None,
     for name in names:
         for i in range(n):
             seed = stable_seed(params.mpc.seed, "mpc", name, i)
-            size = sample_size(params.classes[name], np.random.default_rng(stable_seed(params.mpc.seed, "mpc-size", name, i)))
+            rng = np.random.default_rng(stable_seed(params.mpc.seed, "mpc-size", name, i))
+            size = sample_size(params.classes[name], rng)
             specs.append(TrialSpec(name, i, seed, size))
     return specs
 
@@ -274,6 +276,7 @@ def run_closed_loop(
     trials_per_class: int | None = None,
     workers: int | None = None,
     stats_path: Path | None = None,
+    progress: bool = False,
 ) -> list[TrialResult]:
     """Run the closed-loop trials of ``controller`` (``mpc`` | ``tracking`` | ``oracle``).
 
@@ -281,6 +284,7 @@ def run_closed_loop(
     ``data/blocks/stats.json``) are needed by ``mpc``.  ``workers`` processes (default
     ``mpc.workers``; spawn, each with its own pybullet DIRECT client and one torch thread)
     run independent trials; the results, in :func:`plan_trials` order, do not depend on it.
+    ``progress`` prints one line per finished trial to stderr.
     """
     specs = plan_trials(params, classes, trials_per_class)
     n_workers = max(1, min(params.mpc.workers if workers is None else int(workers), len(specs)))
@@ -289,14 +293,23 @@ def run_closed_loop(
         torch.set_num_threads(1)  # the same arithmetic as in a worker
         runner = TrialRunner(params, controller, model_dir, stats_path)
         try:
-            return [runner.run(s) for s in specs]
+            return [_report(runner.run(s), i, len(specs), progress) for i, s in enumerate(specs)]
         finally:
             runner.close()
             torch.set_num_threads(threads)
     TrialRunner(params, controller, model_dir, stats_path)  # fail on bad input before spawning
     ctx = mp.get_context("spawn")
     with ctx.Pool(n_workers, initializer=_init_worker, initargs=(params, controller, model_dir, stats_path)) as pool:
-        return list(pool.imap(_run_in_worker, specs, chunksize=1))
+        return [_report(r, i, len(specs), progress)
+                for i, r in enumerate(pool.imap(_run_in_worker, specs, chunksize=1))]
+
+
+def _report(r: TrialResult, i: int, n: int, progress: bool) -> TrialResult:
+    if progress:
+        print(f"[{i + 1}/{n}] {r.controller} {r.class_name} #{r.trial}: {r.outcome} after {r.time_s:.2f} s "
+              f"simulated, cost {r.mean_cost:.3f}, saw {r.saw_amplitude_mm:.1f} mm ({r.wall_s:.1f} s wall)",
+              file=sys.stderr, flush=True)
+    return r
 
 
 # --------------------------------------------------------------------------- metrics
@@ -358,7 +371,10 @@ def run_mpc_stage(params: Params, name: str, controller: str = "mpc", root: Path
     model_dir = root / "models" / name if controller == "mpc" else None
     if model_dir is not None and not model_dir.exists():
         raise FileNotFoundError(f"{model_dir}: no trained model '{name}' (run the train stage)")
-    results = run_closed_loop(params, controller, model_dir, stats_path=root / DEFAULT_STATS)
+    if controller == "oracle" and not params.mpc.oracle:
+        raise ValueError("mpc.oracle: is false; the oracle runs K x H x M simulated steps per decision "
+                         "(minutes per trial, see docs/mpc.md), set mpc.oracle=true to run it")
+    results = run_closed_loop(params, controller, model_dir, stats_path=root / DEFAULT_STATS, progress=True)
     metrics = summarize(results)
     out = root / "metrics" / "mpc" / f"{name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)

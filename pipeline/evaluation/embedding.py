@@ -108,7 +108,7 @@ def plot_embeddings(emb: Dict[str, np.ndarray], labels: np.ndarray, scores: Dict
     classes = sorted(set(labels.tolist()))
     cmap = plt.get_cmap("tab10")
     fig, axes = plt.subplots(1, 2, figsize=(11, 5))
-    titles = {"d1": r"$\mathcal{D}_1 = \{p, f_s\}$", "d2": r"$\mathcal{D}_2 = \{p, f_s, f_r\}$"}
+    titles = {"d1": "D1 = {p, f_s}", "d2": "D2 = {p, f_s, f_r}"}
     for ax, key in zip(axes, ("d1", "d2")):
         for k, c in enumerate(classes):
             m = labels == c

@@ -157,7 +157,7 @@ def train_variant(
     L, H = params.preprocess.history_blocks, tc.horizon
     curriculum = Curriculum(phases_for(cfg, tc))
     train_set = BlockWindows(blocks_dir / "train.npz", L, H, max_samples=tc.max_train_samples)
-    val_set = BlockWindows(blocks_dir / "val.npz", L, H, classes=None)
+    val_set = BlockWindows(blocks_dir / "val.npz", L, H)
     for split, ds in (("train", train_set), ("val", val_set)):
         if len(ds) == 0:
             raise ValueError(f"{ds.path}: no window of L+H = {L}+{H} blocks inside one trial ({split} split)")
@@ -201,7 +201,8 @@ def train_variant(
     info = {
         "name": name, "label": cfg.label or name, "seed": seed, "M": train_set.block_size,
         "history_blocks": L, "horizon": H, "classes": train_set.classes,
-        "metrics": {k: v for k, v in metrics.items() if k != "seconds"},
+        # no timing or resume flag: the same run gives the same file
+        "metrics": {k: v for k, v in metrics.items() if k not in ("seconds", "resumed")},
     }
     save_model(out_dir, model, info)
     write_curve(out_dir / CURVE_FILE, rows)

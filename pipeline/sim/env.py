@@ -59,6 +59,7 @@ class CuttingEnv:
         self.gui = bool(gui or sim.gui)
         self.dt = 1.0 / float(sim.control_hz)
         self.substeps = int(sim.substeps)
+        self._dt_phys = self.dt / self.substeps
         self.world: Optional[World] = None
         self.robot: Optional[Robot] = None
         self.object_body = -1
@@ -156,20 +157,25 @@ class CuttingEnv:
 
     def step(self, u: np.ndarray) -> Observation:
         """One control period with the Cartesian velocity command ``u`` (3,) m/s, world frame."""
-        if self._done:
-            raise RuntimeError("sim: step() after the trial ended; call reset()")
+        if self._done:  # the trial has ended: nothing moves, the outcome stays
+            return Observation(self._t, np.array(self._edge[0]), np.array(self.sensor.read(self._reaction, self._edge[1])),
+                               0.0, True, self._outcome)
         robot, law, c = self.robot, self.law, self.world.client
         ux, uy, uz = float(u[0]), float(u[1]), float(u[2])
         if not (math.isfinite(ux) and math.isfinite(uy) and math.isfinite(uz)):
             return self._finish("non_finite")
         robot.command(robot.joint_velocities(self._q, (ux, uy, uz), self._edge[1]))
         pos, _, vel = self._edge
-        body, link, weight = robot.body, robot.knife_link, self._weight
+        x, y, z = pos
+        vy, vz = vel[1], vel[2]
+        body, link, weight, h = robot.body, robot.knife_link, self._weight, self._dt_phys
         for k in range(self.substeps):
             if k:
-                pos, _, vel = robot.edge_state()
-            fy, fz = law(pos[1], pos[2], vel[1], vel[2])
-            pb.applyExternalForce(body, link, (0.0, fy, fz + weight), pos, pb.WORLD_FRAME, physicsClientId=c)
+                # Within a control step the motors hold the joint velocities: the edge moves
+                # on at the velocity read at the step's start (saves a query per sub-step).
+                x, y, z = x + vel[0] * h, y + vy * h, z + vz * h
+            fy, fz = law(y, z, vy, vz)
+            pb.applyExternalForce(body, link, (0.0, fy, fz + weight), (x, y, z), pb.WORLD_FRAME, physicsClientId=c)
             pb.stepSimulation(physicsClientId=c)
         self._read_joints()
         self._t += self.dt
@@ -179,10 +185,15 @@ class CuttingEnv:
     def _observe(self) -> Observation:
         p = self._edge[0]
         f = self.sensor.read(self._reaction, self._edge[1])
-        inv = self.robot.inv_limits
-        ratio = max(abs(t) * i for t, i in zip(self._torques, inv)) if self._steps else 0.0
+        ratio = 0.0
+        if self._steps:
+            for t, i in zip(self._torques, self.robot.inv_limits):
+                r = t * i if t >= 0.0 else -t * i
+                if r > ratio:
+                    ratio = r
         if self._steps and not self._done:
-            if not all(math.isfinite(v) for v in (*p, *f, ratio)):
+            # One sum is non-finite iff a term is (inf - inf gives nan, still non-finite).
+            if not math.isfinite(p[0] + p[1] + p[2] + f[0] + f[1] + f[2] + ratio):
                 self._done, self._outcome = True, "non_finite"
             elif p[2] <= self.board_z + self.sim.success_margin:
                 self._done, self._outcome = True, "success"
@@ -216,14 +227,15 @@ class CuttingEnv:
         bid = pb.saveState(physicsClientId=self.client)
         py = (self.law.get_state() if self.law else None, self.sensor.get_state(), self._t, self._steps,
               self._torque_time, self._done, self._outcome, list(self._q), list(self._torques),
-              self._reaction, self._edge)
+              self._reaction, self._edge, self.robot.get_state())
         return SimState(bid, py)
 
     def restore_state(self, token: SimState) -> None:
         """Return to a snapshot of :meth:`save_state` (same object: valid until the next reset)."""
         pb.restoreState(stateId=token.bullet_id, physicsClientId=self.client)
         (law, sensor, self._t, self._steps, self._torque_time, self._done, self._outcome, q, tq,
-         self._reaction, self._edge) = token.python
+         self._reaction, self._edge, robot) = token.python
+        self.robot.set_state(robot)
         self._q, self._torques = list(q), list(tq)
         if self.law is not None and law is not None:
             self.law.set_state(law)

@@ -27,6 +27,7 @@ from pipeline.sim.knife import CUTTING_ORIENTATION, KNIFE_JOINT, KnifeGeometry
 
 DLS_DAMPING = 1e-3  # lambda^2 of the damped least squares (m^2)
 ORIENTATION_GAIN = 5.0  # 1/s, angular velocity per rad of orientation error
+JACOBIAN_REFRESH = 4  # control steps (20 ms) between Jacobian / DLS-inverse updates
 # A home posture near the cutting pose (elbow up, hand down) to seed the IK.
 HOME_Q = (0.0, 0.2, 0.0, -2.2, 0.0, 2.4, 0.785)
 
@@ -89,6 +90,8 @@ class Robot:
             # No artificial damping: the motors and the force law are the only resistances.
             pb.changeDynamics(self.body, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=client)
         self._zeros = [0.0] * 7
+        self._pinv: np.ndarray | None = None
+        self._refresh = 0
 
     # ------------------------------------------------------------------ posture
     def reset_to(self, edge_position: Sequence[float], iterations: int = 60) -> None:
@@ -112,6 +115,7 @@ class Robot:
                 break
         if err > 1e-3:
             raise RuntimeError(f"sim: the knife cannot reach {list(edge_position)} (IK error {err:.4f} m)")
+        self._pinv, self._refresh = None, 0
         self.hold()
 
     def hold(self) -> None:
@@ -138,16 +142,28 @@ class Robot:
 
         Damped least squares on the 6 x 7 Jacobian at the edge:
         ``dq = J^T (J J^T + lambda^2 I)^-1 [u; w]`` with ``w`` the angular velocity that
-        turns ``orientation`` back to the cutting orientation.
+        turns ``orientation`` back to the cutting orientation.  The 7 x 6 DLS inverse is
+        recomputed every ``JACOBIAN_REFRESH`` control steps (the arm moves millimetres in
+        between; the outer force/position loop and the orientation feedback correct the rest).
         """
-        jl, ja = pb.calculateJacobian(self.body, self.knife_link, self.edge_from_com, list(q),
-                                      self._zeros, self._zeros, physicsClientId=self.client)
-        J = np.array(jl + ja)  # 6 x 7
-        w = orientation_error(orientation, CUTTING_ORIENTATION)
-        v = np.array([u[0], u[1], u[2], ORIENTATION_GAIN * w[0], ORIENTATION_GAIN * w[1], ORIENTATION_GAIN * w[2]])
-        A = J @ J.T
-        A[np.diag_indices(6)] += DLS_DAMPING
-        return (J.T @ np.linalg.solve(A, v)).tolist()
+        if self._refresh <= 0 or self._pinv is None:
+            jl, ja = pb.calculateJacobian(self.body, self.knife_link, self.edge_from_com, list(q),
+                                          self._zeros, self._zeros, physicsClientId=self.client)
+            J = np.array(jl + ja)  # 6 x 7
+            A = J @ J.T
+            A[np.diag_indices(6)] += DLS_DAMPING
+            self._pinv = np.linalg.solve(A, J).T  # 7 x 6, J^T A^-1 (A symmetric)
+            self._refresh = JACOBIAN_REFRESH
+        self._refresh -= 1
+        wx, wy, wz = orientation_error(orientation, CUTTING_ORIENTATION)
+        k = ORIENTATION_GAIN
+        return (self._pinv @ np.array((u[0], u[1], u[2], k * wx, k * wy, k * wz))).tolist()
+
+    def get_state(self) -> tuple:
+        return (self._pinv, self._refresh)
+
+    def set_state(self, token: tuple) -> None:
+        self._pinv, self._refresh = token
 
     def command(self, dq: Sequence[float]) -> None:
         pb.setJointMotorControlArray(self.body, self.arm_joints, pb.VELOCITY_CONTROL,

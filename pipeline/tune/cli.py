@@ -21,7 +21,7 @@ from optuna.trial import FrozenTrial, TrialState
 
 from pipeline.config import ParamsError, load_params, to_dict
 from pipeline.tune.export import ExportError, apply_to_params, dvc_command, format_value, write_best
-from pipeline.tune.objectives import OBJECTIVES, PrerequisiteError
+from pipeline.tune.objectives import OBJECTIVES, PREREQUISITES, PrerequisiteError
 from pipeline.tune.runner import counts, run_worker
 from pipeline.tune.spaces import KINDS, Space, SpaceError, default_space_file, load_space
 from pipeline.tune.storage import (StorageError, default_storage_url, display_url, open_storage,
@@ -81,6 +81,8 @@ def _print_trial(trial: FrozenTrial, study: optuna.Study) -> None:
         extra = f" at step {max(trial.intermediate_values) if trial.intermediate_values else '-'}"
     if trial.state == TrialState.FAIL:
         extra = f" ({trial.user_attrs.get('fail_reason', 'failed')})"
+    if "success_rate" in trial.user_attrs:  # mpc: what the value is made of
+        extra += f" (success {trial.user_attrs['success_rate']:.0%} of {trial.user_attrs.get('trials', '?')})"
     print(f"[tune] trial {trial.number:3d} {trial.state.name:8s} value {vtxt}{extra} | {best_txt} | {params}",
           flush=True)
 
@@ -106,10 +108,11 @@ def prepare(args: argparse.Namespace):
     space = load_space(space_file, args.kind, args.model, base, root, base_overrides, args.profiles)
     # the base the trials vary, with the budget applied (list entries are taken from it)
     budgeted = load_params(root, overrides=base_overrides + space.budget_overrides(), profiles=args.profiles)
-    objective = OBJECTIVES[args.kind](space, root, budgeted, base_overrides, args.profiles)
+    PREREQUISITES[args.kind](root, args.model)  # cheap checks before the heavy imports
     study_name = args.study or f"{args.kind}-{args.model}"
     url = args.storage or default_storage_url(root, study_name)
     probe(url)
+    objective = OBJECTIVES[args.kind](space, root, budgeted, base_overrides, args.profiles)
     return root, space, budgeted, objective, study_name, url
 
 

@@ -26,6 +26,7 @@ from pipeline.config import Params, load_params
 from pipeline.tune.spaces import Space, to_overrides
 
 BLOCK_FILES = ("train.npz", "val.npz", "stats.json")
+STATS_FILE = Path("data") / "blocks" / "stats.json"
 PRUNE_MONITOR = "val_loss_h"  # DynamicsModule: the loss at train.horizon in every epoch
 
 
@@ -44,13 +45,15 @@ def blocks_dir_for(root: Path) -> Path:
 
 
 def model_dir_for(root: Path, model: str) -> Path:
-    """``root/models/<model>``, checked: the mpc study needs the trained model."""
-    from pipeline.models.io import MODEL_FILE, list_seeds
-
+    """``root/models/<model>``, checked: the mpc study needs the trained model (a
+    ``model.pt`` there or in a ``seed<s>/`` sub-directory, as :mod:`pipeline.models.io`)."""
     path = Path(root) / "models" / model
-    if not (path / MODEL_FILE).exists() and not list_seeds(path):
+    if not (path / "model.pt").exists() and not list(path.glob("seed*/model.pt")):
         raise PrerequisiteError(
             f"{path}: no trained model; run `dvc repro train@{model}` first")
+    stats = Path(root) / STATS_FILE
+    if not stats.exists():
+        raise PrerequisiteError(f"{stats}: missing (the MPC normalises with it); run `dvc repro preprocess` first")
     return path
 
 
@@ -65,11 +68,10 @@ def trial_params(trial: optuna.Trial, space: Space, root: Path, base: Params,
 def make_train_objective(space: Space, root: Path, base: Params, base_overrides: Sequence[str],
                          profiles: Sequence[str]) -> Callable[[optuna.Trial], float]:
     """Validation MSE at H = ``train.horizon`` of variant ``space.model`` (minimise)."""
+    blocks = blocks_dir_for(root)  # before the heavy imports: a missing input fails fast
     from optuna_integration import PyTorchLightningPruningCallback
 
     from pipeline.models.train import train_variant
-
-    blocks = blocks_dir_for(root)
 
     def objective(trial: optuna.Trial) -> float:
         params = trial_params(trial, space, root, base, base_overrides, profiles)
@@ -85,28 +87,19 @@ def make_train_objective(space: Space, root: Path, base: Params, base_overrides:
     return objective
 
 
-def closed_loop_score(results: Sequence[Any], timeout_s: float, failure_penalty: float) -> Dict[str, float]:
-    """Mean time to cut over closed-loop trials, a failure counting ``timeout_s x penalty``.
+def closed_loop_score(results: Sequence[Any], timeout_s: float, failure_penalty: float) -> Dict[str, Any]:
+    """The task outcome of closed-loop trials: the mean over trials of the time to cut, a
+    failed trial (timeout, torque limit, ...) counting ``timeout_s x failure_penalty``.
 
-    ``results``: :class:`pipeline.evaluation.closed_loop.TrialResult` items (``success``,
-    ``time_to_cut_s``).  Returns ``score``, ``success_rate``, ``mean_time_success_s``, ``n``.
+    ``results``: :class:`pipeline.evaluation.closed_loop.TrialResult` items.  Returns
+    ``score`` and the closed loop's own :func:`summarize` ``overall`` metrics.
     """
+    from pipeline.evaluation.closed_loop import summarize
+
     if not results:
-        raise ValueError("closed loop: no trials ran (are there seen classes?)")
-    times: List[float] = []
-    ok: List[float] = []
-    for r in results:
-        if r.success:
-            times.append(float(r.time_to_cut_s))
-            ok.append(float(r.time_to_cut_s))
-        else:
-            times.append(timeout_s * failure_penalty)
-    return {
-        "score": sum(times) / len(times),
-        "success_rate": len(ok) / len(results),
-        "mean_time_success_s": sum(ok) / len(ok) if ok else float("nan"),
-        "n": float(len(results)),
-    }
+        raise ValueError("closed loop: no trials ran")
+    penalised = [float(r.time_to_cut_s) if r.success else timeout_s * failure_penalty for r in results]
+    return {"score": sum(penalised) / len(penalised), **summarize(results)["overall"]}
 
 
 def seen_classes(params: Params) -> List[str]:
@@ -116,9 +109,8 @@ def seen_classes(params: Params) -> List[str]:
 def make_mpc_objective(space: Space, root: Path, base: Params, base_overrides: Sequence[str],
                        profiles: Sequence[str]) -> Callable[[optuna.Trial], float]:
     """Closed-loop time to cut on seen classes with failures penalised (minimise)."""
-    from pipeline.evaluation.closed_loop import run_closed_loop
-
     model_dir = model_dir_for(root, space.model)
+    from pipeline.evaluation.closed_loop import run_closed_loop
     penalty = float(space.objective.get("failure_penalty", 2.0))
     classes = seen_classes(base)
     if not classes:
@@ -128,13 +120,17 @@ def make_mpc_objective(space: Space, root: Path, base: Params, base_overrides: S
         params = trial_params(trial, space, root, base, base_overrides, profiles)
         results = run_closed_loop(params, "mpc", model_dir, classes=list(classes),
                                   trials_per_class=params.mpc.trials_per_class,
-                                  workers=params.mpc.workers)
+                                  workers=params.mpc.workers, stats_path=Path(root) / STATS_FILE)
         score = closed_loop_score(results, params.mpc.timeout_s, penalty)
-        for key in ("success_rate", "mean_time_success_s"):
-            trial.set_user_attr(key, score[key])
+        for key in ("success_rate", "time_to_cut_s", "mean_cost", "trials"):
+            trial.set_user_attr(key, score[key])  # for the dashboard; not the objective
         return score["score"]
 
     return objective
 
 
 OBJECTIVES = {"train": make_train_objective, "mpc": make_mpc_objective}
+PREREQUISITES: Dict[str, Callable[[Path, str], Path]] = {
+    "train": lambda root, model: blocks_dir_for(root),
+    "mpc": model_dir_for,
+}

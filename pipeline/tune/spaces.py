@@ -32,6 +32,7 @@ import yaml
 from pipeline.config import Params, ParamsError, load_params, to_dict
 
 KINDS = ("train", "mpc")
+OBJECTIVE_KEYS = {"train": {}, "mpc": {"failure_penalty": 1.0}}  # key -> minimum
 TYPES = ("float", "int", "categorical")
 PRUNERS = ("median", "percentile", "successive_halving", "hyperband", "none")
 TOP_KEYS = {"direction", "n_trials", "sampler", "pruner", "budget", "objective", "space", "arch"}
@@ -238,6 +239,13 @@ def load_space(path: Path, kind: str, model: str, base: Params, root: Path,
     except ParamsError as exc:
         raise SpaceError(f"{path}: budget: {exc}") from None
     _check_bounds(space, wheres, base, root, base_overrides, profiles)
+    for key, value in space.objective.items():
+        if key not in OBJECTIVE_KEYS[kind]:
+            raise SpaceError(f"{path}: objective.{key}: not a setting of the {kind} objective "
+                             f"(have: {', '.join(OBJECTIVE_KEYS[kind]) or 'none'})")
+        low = OBJECTIVE_KEYS[kind][key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value < low:
+            raise SpaceError(f"{path}: objective.{key}: must be a number >= {low}, got {value!r}")
     kind_ = space.pruner.get("type", "median")
     if kind_ not in PRUNERS:
         raise SpaceError(f"{path}: pruner.type: '{kind_}' is not one of {', '.join(PRUNERS)}")

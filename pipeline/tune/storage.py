@@ -8,6 +8,8 @@ worker as failed instead of leaving them RUNNING forever.
 from __future__ import annotations
 
 import importlib.util
+import random
+import time
 import warnings
 from pathlib import Path
 from typing import Optional
@@ -17,6 +19,7 @@ import sqlalchemy
 
 HEARTBEAT_S = 10  # a running trial records a heartbeat this often
 GRACE_S = 60  # ...and counts as stale (-> FAIL) after this long without one
+OPEN_ATTEMPTS = 3
 
 
 class StorageError(RuntimeError):
@@ -101,12 +104,17 @@ def open_storage(url: str, heartbeat: bool = True) -> optuna.storages.RDBStorage
         kwargs["engine_kwargs"] = {"connect_args": {"connect_timeout": 10}, "pool_pre_ping": True}
     if heartbeat:
         kwargs.update(heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S)
-    try:
-        with warnings.catch_warnings():  # heartbeats are flagged experimental
-            warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
-            return optuna.storages.RDBStorage(normalize_url(url), **kwargs)
-    except Exception as exc:  # noqa: BLE001 - sqlalchemy/optuna raise many types here
-        raise StorageError(f"--storage: cannot open {display_url(url)}: {exc}") from None
+    for attempt in range(OPEN_ATTEMPTS):
+        try:
+            with warnings.catch_warnings():  # heartbeats are flagged experimental
+                warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+                return optuna.storages.RDBStorage(normalize_url(url), **kwargs)
+        except Exception as exc:  # noqa: BLE001 - sqlalchemy/optuna raise many types here
+            # workers starting together on a fresh database race to create its tables
+            if attempt == OPEN_ATTEMPTS - 1:
+                raise StorageError(f"--storage: cannot open {display_url(url)}: {exc}") from None
+            time.sleep(0.5 + random.random())
+    raise AssertionError("unreachable")
 
 
 def study_exists(storage: optuna.storages.BaseStorage, name: str) -> Optional[int]:
