@@ -25,6 +25,7 @@ stages:
         - pipeline/config.py
         - pipeline/sim
         - pipeline/control/damping.py
+        - pipeline/control/trajectory.py
         - pipeline/data/trial.py
         - pipeline/data/collect.py
       params:

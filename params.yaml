@@ -218,6 +218,7 @@ mpc:
     fz: [0.0, 20.0]
     warm_start: true
     noise_std: [5.0, 5.0]
+    per_block: false         # false: each candidate holds one f_r over the horizon (the paper's 25 inputs)
 
 report:
   sawing_classes: [cake, eggplant]   # Fig. 4: a soft and a stiff class

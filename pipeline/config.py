@@ -268,6 +268,7 @@ class SamplingConfig:
     fz: List[float] = _f(factory=lambda: [0.0, 20.0], len=2)
     warm_start: bool = True  # include the shifted previous best plan as a candidate
     noise_std: List[float] = _f(factory=lambda: [5.0, 5.0], len=2, ge=0)  # for cem/mppi
+    per_block: bool = False  # False: a candidate holds one f_r over the horizon; True: one per block
 
 
 @dataclass

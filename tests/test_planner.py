@@ -49,6 +49,16 @@ def test_shooting_samples_the_box_and_keeps_the_argmin(params):
     assert plan.cost == pytest.approx(float(_quadratic([0.0, 5.0])(c)[best]))
 
 
+def test_candidates_hold_one_force_over_the_horizon_unless_per_block(params):
+    held = Planner(params.mpc, seed=0).uniform()
+    assert torch.equal(held, held[:, :1].expand_as(held))
+    cfg = dataclasses.replace(params.mpc, sampling=dataclasses.replace(params.mpc.sampling, per_block=True))
+    free = Planner(cfg, seed=0).uniform()
+    assert not torch.equal(free[:, 0], free[:, 1])
+    g = Planner(cfg, seed=0).gaussian(torch.zeros(cfg.horizon, 2), torch.ones(2))
+    assert not torch.equal(g[:, 0], g[:, 1])
+
+
 def test_warm_start_puts_the_shifted_plan_first_and_never_loses_it(params):
     planner = Planner(params.mpc, seed=0)
     first = planner.plan(_quadratic([3.0, 7.0]))

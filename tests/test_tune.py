@@ -203,6 +203,37 @@ def test_timeout_stops_starting_new_trials(tmp_path):
     assert len(study.get_trials(states=(TrialState.COMPLETE,))) == len(result.ran)
 
 
+RACE_WORKER = """
+import sys, optuna
+from pipeline.tune.runner import run_worker
+from pipeline.tune.storage import open_storage
+study = optuna.create_study(study_name="race", storage=open_storage(sys.argv[1]), load_if_exists=True)
+run_worker(study, lambda t: t.suggest_float("x", 0, 1), int(sys.argv[2]), seed=0,
+           make_sampler=lambda s: optuna.samplers.RandomSampler(seed=s))
+"""
+
+
+def race_workers(url: str, n: int, workers: int = 4) -> List[optuna.trial.FrozenTrial]:
+    """``workers`` processes on one study with an instant objective (all time in the race
+    for slots), the same seed each; returns the study's trials."""
+    from pipeline.tune.storage import normalize_url
+
+    procs = [subprocess.Popen([sys.executable, "-c", RACE_WORKER, url, str(n)], stderr=subprocess.PIPE, text=True)
+             for _ in range(workers)]
+    for p in procs:
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err[-3000:]
+    return optuna.load_study(study_name="race", storage=normalize_url(url)).get_trials()
+
+
+def test_racing_worker_processes_on_sqlite_finish_exactly_n(tmp_path):
+    trials = race_workers(f"sqlite:///{tmp_path / 'race.db'}", 30)
+    done = [t for t in trials if t.state == TrialState.COMPLETE]
+    assert len(done) == 30 and sorted(t.number for t in done) == list(range(30))
+    assert all(t.state == TrialState.WAITING for t in trials if t.number >= 30)  # handed back
+    assert len({t.params["x"] for t in done}) == 30  # same --seed, still no repeated point
+
+
 # ------------------------------------------------------------------ real train studies
 def test_train_study_runs_resumes_and_exports(project, capsys):
     assert tune(project, "train", "--model", "lstm_lr_c", "--n-trials", "2", "--seed", "3") == 0

@@ -21,7 +21,7 @@ from optuna.trial import TrialState
 
 from pipeline.tune.cli import main
 from pipeline.tune.storage import normalize_url
-from test_tune import make_project
+from test_tune import make_project, race_workers
 
 pytestmark = pytest.mark.postgres
 
@@ -125,3 +125,11 @@ def test_two_workers_on_postgres_finish_exactly_n_trials(postgres_url, tmp_path,
     assert "[tune] trial " not in capsys.readouterr().out
     assert len(study.get_trials(states=(TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL))) == n
     assert not list((project / "optuna").glob("*.db"))
+
+
+def test_racing_worker_processes_on_postgres_finish_exactly_n(postgres_url):
+    trials = race_workers(postgres_url, 30)
+    done = [t for t in trials if t.state == TrialState.COMPLETE]
+    assert len(done) == 30 and sorted(t.number for t in done) == list(range(30))
+    assert all(t.state == TrialState.WAITING for t in trials if t.number >= 30)
+    assert len({t.params["x"] for t in done}) == 30

@@ -10,10 +10,13 @@ oracle, whose score runs each candidate in the simulator.
 
 Candidates (documented in ``docs/mpc.md``):
 
-- ``shooting``: ``K`` sequences uniform in the box ``mpc.sampling.fy x fz``, drawn
-  independently per block.  With ``warm_start`` candidate 0 is the previous best plan
-  shifted by one block (its last block repeated), so a good plan is never lost.
-- ``cem``: ``cem_iterations`` rounds of ``K`` Gaussian samples around a mean (the shifted
+- ``shooting``: ``K`` sequences uniform in the box ``mpc.sampling.fy x fz``: one force
+  held over the whole horizon (``per_block: false``, the paper's "25 potential inputs"),
+  or drawn independently per block (``per_block: true``).  With ``warm_start`` candidate 0
+  is the previous best plan shifted by one block (its last block repeated), so a good plan
+  is never lost.
+- ``cem``: ``cem_iterations`` rounds of ``K`` Gaussian samples (the noise, like the
+  uniform draw, held over the horizon or per block) around a mean (the shifted
   previous plan, or the box centre), std ``noise_std`` at first and then the elite's
   std; the ``cem_elite`` best refit the mean and std; returns the best sample seen.
 - ``mppi``: ``K`` Gaussian perturbations (std ``noise_std``) of the shifted nominal
@@ -65,7 +68,9 @@ class Planner:
         self.hi = torch.tensor([s.fy[1], s.fz[1]], dtype=torch.float32)  # 2
         self.noise_std = torch.tensor(s.noise_std, dtype=torch.float32)  # 2
         self.warm_start = s.warm_start
+        self.draw_h = self.H if s.per_block else 1  # blocks drawn independently per candidate
         self.generator = torch.Generator().manual_seed(int(seed))
+        self._draw = torch.empty(self.K, self.draw_h, 2)
         self._buffer = torch.empty(self.K, self.H, 2)  # preallocated candidates
         self.previous: Optional[torch.Tensor] = None  # H x 2, the last plan
 
@@ -88,13 +93,13 @@ class Planner:
 
     def uniform(self) -> torch.Tensor:
         """``K x H x 2`` candidates uniform in the box (written into the preallocated buffer)."""
-        torch.rand(self.K, self.H, 2, generator=self.generator, out=self._buffer)
-        return self._buffer.mul_(self.hi - self.lo).add_(self.lo)
+        torch.rand(self.K, self.draw_h, 2, generator=self.generator, out=self._draw)
+        return self._buffer.copy_(self._draw.expand(self.K, self.H, 2)).mul_(self.hi - self.lo).add_(self.lo)
 
     def gaussian(self, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
         """``K x H x 2`` samples ``mean + std * N(0, 1)`` clipped to the box."""
-        torch.randn(self.K, self.H, 2, generator=self.generator, out=self._buffer)
-        return self._buffer.mul_(std).add_(mean).clamp_(self.lo, self.hi)
+        torch.randn(self.K, self.draw_h, 2, generator=self.generator, out=self._draw)
+        return self._buffer.copy_(self._draw.expand(self.K, self.H, 2)).mul_(std).add_(mean).clamp_(self.lo, self.hi)
 
     def _with_warm_start(self, candidates: torch.Tensor, first: Optional[torch.Tensor]) -> torch.Tensor:
         if self.warm_start and first is not None:

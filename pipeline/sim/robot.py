@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import re
 import tempfile
 from pathlib import Path
@@ -47,7 +48,7 @@ def write_panda_urdf(knife: KnifeGeometry) -> Path:
     digest = hashlib.sha1(text.encode()).hexdigest()[:12]
     path = Path(tempfile.gettempdir()) / f"cutting_panda_knife_{digest}.urdf"
     if not path.exists():
-        tmp = path.with_suffix(f".{np.random.randint(1 << 30)}.tmp")
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")  # atomic: parallel collect stages race here
         tmp.write_text(text)
         tmp.replace(path)
     return path

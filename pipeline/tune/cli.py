@@ -14,12 +14,12 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
-from pipeline.config import ParamsError, load_params, to_dict
+from pipeline.config import Params, ParamsError, load_params, to_dict
 from pipeline.tune.export import ExportError, apply_to_params, dvc_command, format_value, write_best
 from pipeline.tune.objectives import OBJECTIVES, PREREQUISITES, PrerequisiteError
 from pipeline.tune.runner import counts, run_worker
@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="RDB URL (default sqlite:///optuna/<study>.db in the project); "
                         "postgresql://user@host:port/db for several machines")
     p.add_argument("--study", default=None, help="study name (default <kind>-<model>)")
-    p.add_argument("--seed", type=int, default=None, help="TPE sampler seed (trial n uses seed + n)")
+    p.add_argument("--seed", type=int, default=None, help="TPE sampler seed (trial n samples with a seed derived from (seed, n))")
     p.add_argument("--space", type=Path, default=None, help="search-space file (default conf/tune/<kind>.yaml)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="extra params override for every trial (repeatable)")
@@ -92,8 +92,9 @@ def _check_n(n: Optional[int]) -> None:
         raise UsageError(f"--n-trials: must be >= 1, got {n}")
 
 
-def prepare(args: argparse.Namespace):
-    """Check every input; nothing is written.  Returns (space, base params, objective, url)."""
+def prepare(args: argparse.Namespace) -> Tuple[Path, Space, Params, Callable[[optuna.Trial], float], str, str]:
+    """Check every input, cheapest first; nothing is written.  Returns (root, space, the
+    budgeted base params, objective, study name, storage URL)."""
     _check_n(args.n_trials)
     if args.timeout is not None and args.timeout <= 0:
         raise UsageError(f"--timeout: must be > 0 seconds, got {args.timeout}")

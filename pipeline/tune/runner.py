@@ -27,6 +27,7 @@ import warnings
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional
 
+import numpy as np
 import optuna
 from optuna.storages import fail_stale_trials
 from optuna.storages._heartbeat import get_heartbeat_thread  # the heartbeat optimize() uses
@@ -56,6 +57,12 @@ def counts(study: optuna.Study) -> Dict[str, int]:
     return out
 
 
+def trial_seed(seed: int, number: int) -> int:
+    """The sampler seed of trial ``number``: a hash of (seed, number), so trial numbers
+    (unique across workers) never share a stream, even when workers share ``seed``."""
+    return int(np.random.SeedSequence([seed, number]).generate_state(1)[0])
+
+
 def _slots_taken(study: optuna.Study, below: Optional[int] = None) -> int:
     trials = study.get_trials(deepcopy=False, states=COUNTED)
     return sum(1 for t in trials if below is None or t.number < below)
@@ -67,8 +74,8 @@ def run_worker(study: optuna.Study, objective: Objective, n_trials: int,
                on_trial: Optional[Report] = None) -> WorkerResult:
     """Run trials of ``study`` until it holds ``n_trials`` (see the module docstring).
 
-    ``seed`` and ``make_sampler``: trial ``n`` samples with ``make_sampler(seed + n)``, so a
-    single worker is reproducible and parallel workers do not draw the same points.
+    ``seed`` and ``make_sampler``: trial ``n`` samples with ``make_sampler(trial_seed(seed, n))``,
+    so a single worker is reproducible and parallel workers do not draw the same points.
     An exception in ``objective`` fails that trial (recorded, the loop goes on); a NaN or
     infinite value fails it too.  KeyboardInterrupt fails the running trial and re-raises.
     """
@@ -100,7 +107,7 @@ def _loop(study: optuna.Study, objective: Objective, n_trials: int, timeout_s: O
             return result
         if make_sampler is not None:
             # the sampler draws lazily at suggest time, so it can be set per trial here
-            study.sampler = make_sampler(None if seed is None else seed + trial.number)
+            study.sampler = make_sampler(None if seed is None else trial_seed(seed, trial.number))
         state, value = _run_one(study, trial, objective)
         frozen = study.tell(trial, value, state=state, skip_if_finished=True)
         result.ran.append(frozen.number)
