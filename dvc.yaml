@@ -13,6 +13,17 @@ plots:
       title: Validation MSE of the relative displacements vs horizon (per block)
       x_label: horizon (blocks of 50 ms)
       y_label: MSE (mm^2)
+  - training_curves:          # train and validation loss per epoch, every variant (first seed)
+      template: linear
+      x: epoch
+      y:
+        plots/train/rnn.csv: [train_loss, val_loss]
+        plots/train/lstm.csv: [train_loss, val_loss]
+        plots/train/lstm_c.csv: [train_loss, val_loss]
+        plots/train/lstm_lr_c.csv: [train_loss, val_loss]
+      title: Training curves (val_loss at the current curriculum horizon)
+      x_label: epoch
+      y_label: MSE (normalised)
   - plots/embedding.png
 
 stages:
@@ -72,9 +83,9 @@ stages:
       outs:
         - models/${key}
       plots:
-        - plots/train/${key}.csv:
+        - plots/train/${key}.csv:   # a stage plot takes one y; both curves: top-level training_curves
             x: epoch
-            y: [train_loss, val_loss]
+            y: val_loss
 
   evaluate:
     foreach: ${models}

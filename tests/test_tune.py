@@ -189,6 +189,22 @@ def test_a_worker_that_loses_the_last_slot_hands_its_trial_back(tmp_path):
     assert run_worker(study, objective, 4).ran == [3]
 
 
+def test_an_interrupted_run_keeps_its_trials_and_resumes(tmp_path):
+    storage = f"sqlite:///{tmp_path / 's.db'}"
+    study = optuna.create_study(study_name="s", storage=storage)
+
+    def interrupted(trial):
+        if trial.number == 2:
+            raise KeyboardInterrupt
+        return trial.suggest_float("x", 0, 1)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_worker(study, interrupted, 5)
+    stored = optuna.load_study(study_name="s", storage=storage)
+    assert [t.state for t in stored.trials] == [TrialState.COMPLETE, TrialState.COMPLETE, TrialState.FAIL]
+    assert run_worker(stored, lambda t: t.suggest_float("x", 0, 1), 5).ran == [3, 4]
+
+
 def test_timeout_stops_starting_new_trials(tmp_path):
     import time
 

@@ -95,8 +95,12 @@ def run_tracking_trial(
                 max_sum = ratio_sum
         outcome = obs.outcome or "timeout"
         t, P, F, FR, PD = t[:n], P[:n], F[:n], FR[:n], PD[:n]
-        if not np.all(np.isfinite(F)):
-            F = np.where(np.isfinite(F), F, 0.0)  # the last reading of a non-finite state
+        # A non-finite state ends the trial: keep only the finite steps before it, so
+        # the recorded trial is clean data and the outcome says what happened.
+        bad = ~(np.isfinite(P).all(1) & np.isfinite(F).all(1) & np.isfinite(FR).all(1))
+        if bad.any():
+            k = int(np.argmax(bad))
+            t, P, F, FR, PD = t[:k], P[:k], F[:k], FR[:k], PD[:k]
         meta = {
             "class": class_name,
             "gains": to_dict(gains),

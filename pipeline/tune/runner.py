@@ -30,7 +30,7 @@ from typing import Callable, Dict, List, Optional
 import numpy as np
 import optuna
 from optuna.storages import fail_stale_trials
-from optuna.storages._heartbeat import get_heartbeat_thread  # the heartbeat optimize() uses
+from optuna.storages._heartbeat import get_heartbeat_thread, is_heartbeat_enabled  # as optimize() uses them
 from optuna.trial import FrozenTrial, TrialState
 
 COUNTED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL, TrialState.RUNNING)
@@ -92,7 +92,7 @@ def _loop(study: optuna.Study, objective: Objective, n_trials: int, timeout_s: O
     result = WorkerResult()
     start = time.monotonic()
     while True:
-        if optuna.storages._heartbeat.is_heartbeat_enabled(study._storage):
+        if is_heartbeat_enabled(study._storage):
             fail_stale_trials(study)  # a killed worker's RUNNING trial -> FAIL
         if _slots_taken(study) >= n_trials:
             return result
