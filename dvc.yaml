@@ -143,6 +143,10 @@ stages:
         - pipeline/sim
         - pipeline/models
         - pipeline/evaluation/closed_loop.py
+        - pipeline/config.py
+        - pipeline/data/blocks.py
+        - pipeline/data/normalise.py
+        - pipeline/data/collect.py
         - data/blocks/stats.json
         - models/${key}
       params:
@@ -151,6 +155,7 @@ stages:
         - classes
         - preprocess.history_blocks
         - preprocess.block_size
+        - train.num_threads
       metrics:
         - metrics/mpc/${key}.json
       outs:
@@ -163,11 +168,15 @@ stages:
       - pipeline/control
       - pipeline/sim
       - pipeline/evaluation/closed_loop.py
+      - pipeline/config.py
+      - pipeline/data/collect.py
+      - pipeline/data/trial.py
     params:
       - mpc
       - sim
       - classes
       - collect.general_gains
+      - preprocess.block_size
     metrics:
       - metrics/mpc/tracking.json
     outs:

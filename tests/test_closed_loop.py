@@ -149,6 +149,12 @@ def test_stage_writes_metrics_and_trajectories(params, tmp_path):
     assert {r[0] for r in rows[1:]} == {"cake"}
     trials = json.loads((tmp_path / "plots" / "mpc" / "tiny" / "trials.json").read_text())
     assert [t["class_name"] for t in trials] == ["cake", "cheese"]
+    # a second run writes byte-identical outputs (no timings in them)
+    outs = [tmp_path / "metrics" / "mpc" / "tiny.json", tmp_path / "plots" / "mpc" / "tiny" / "trials.json",
+            tmp_path / "plots" / "mpc" / "tiny" / "trajectories.csv"]
+    first = [p.read_bytes() for p in outs]
+    run_mpc_stage(short, "tiny", root=tmp_path)
+    assert [p.read_bytes() for p in outs] == first
 
 
 def test_missing_inputs_are_named(params, tmp_path):

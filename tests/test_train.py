@@ -32,6 +32,18 @@ class StopAfter(pl.Callback):
             trainer.should_stop = True
 
 
+class Kill(pl.Callback):
+    """A hard interruption (like a killed process) at the start of epoch ``epoch``: Lightning
+    saves nothing on an exception, so only the per-epoch checkpoint can survive."""
+
+    def __init__(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def on_train_epoch_start(self, trainer, pl_module):
+        if trainer.current_epoch == self.epoch:
+            raise RuntimeError("killed")
+
+
 def _curve(path):
     with open(path) as fh:
         return list(csv.DictReader(fh))
@@ -63,9 +75,10 @@ def test_outputs_and_determinism(tmp_path, blocks_dir, params):
 def test_resume_matches_uninterrupted(tmp_path, blocks_dir, params):
     cache = tmp_path / "cache"
     full = train_variant(params, "rnn", blocks_dir, tmp_path / "full", seed=0, cache_dir=cache)
-    with pytest.raises(TrainingInterrupted, match="epoch 1 of 3"):
-        train_variant(params, "rnn", blocks_dir, tmp_path / "part", seed=0, callbacks=[StopAfter(1)], cache_dir=cache)
+    with pytest.raises(RuntimeError, match="killed"):
+        train_variant(params, "rnn", blocks_dir, tmp_path / "part", seed=0, callbacks=[Kill(2)], cache_dir=cache)
     assert len(list(cache.rglob("last.ckpt"))) == 1 and not (tmp_path / "part" / "model.pt").exists()
+    assert torch.load(next(cache.rglob("last.ckpt")), weights_only=False)["epoch"] == 1  # epochs 0, 1 done
     resumed = train_variant(params, "rnn", blocks_dir, tmp_path / "part", seed=0, cache_dir=cache)
     assert resumed["resumed"] and not full["resumed"]
     assert resumed["curve"] == full["curve"]
@@ -73,6 +86,14 @@ def test_resume_matches_uninterrupted(tmp_path, blocks_dir, params):
     b, _ = load_model(tmp_path / "part")
     for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values()):
         torch.testing.assert_close(va, vb, msg=k)
+
+
+def test_early_stop_keeps_the_checkpoint(tmp_path, blocks_dir, params):
+    cache = tmp_path / "cache"
+    with pytest.raises(TrainingInterrupted, match="epoch 1 of 3"):
+        train_variant(params, "rnn", blocks_dir, tmp_path / "m", seed=0, callbacks=[StopAfter(1)], cache_dir=cache)
+    assert len(list(cache.rglob("last.ckpt"))) == 1 and not (tmp_path / "m" / "model.pt").exists()
+    assert train_variant(params, "rnn", blocks_dir, tmp_path / "m", seed=0, cache_dir=cache)["resumed"]
 
 
 def test_changed_params_do_not_resume(tmp_path, blocks_dir, params):

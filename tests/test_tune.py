@@ -22,7 +22,7 @@ from optuna.trial import TrialState
 from conftest import make_blocks_dir
 from pipeline.config import PROJECT_ROOT, load_params, to_dict
 from pipeline.tune.cli import main
-from pipeline.tune.export import apply_to_params, dvc_command, format_value, nested_fragment
+from pipeline.tune.export import apply_to_params, dvc_command, format_value, nested_fragment, write_best
 from pipeline.tune.runner import run_worker
 from pipeline.tune.spaces import SpaceError, load_space, to_overrides
 
@@ -189,19 +189,21 @@ def test_a_worker_that_loses_the_last_slot_hands_its_trial_back(tmp_path):
     assert run_worker(study, objective, 4).ran == [3]
 
 
-def test_an_interrupted_run_keeps_its_trials_and_resumes(tmp_path):
+@pytest.mark.parametrize("interrupt", [KeyboardInterrupt, SystemExit])  # Lightning: Ctrl-C -> sys.exit(1)
+def test_an_interrupted_run_keeps_its_trials_and_resumes(tmp_path, interrupt):
     storage = f"sqlite:///{tmp_path / 's.db'}"
     study = optuna.create_study(study_name="s", storage=storage)
 
     def interrupted(trial):
         if trial.number == 2:
-            raise KeyboardInterrupt
+            raise interrupt(1)
         return trial.suggest_float("x", 0, 1)
 
     with pytest.raises(KeyboardInterrupt):
         run_worker(study, interrupted, 5)
     stored = optuna.load_study(study_name="s", storage=storage)
     assert [t.state for t in stored.trials] == [TrialState.COMPLETE, TrialState.COMPLETE, TrialState.FAIL]
+    assert stored.trials[2].user_attrs["fail_reason"] == "interrupted"
     assert run_worker(stored, lambda t: t.suggest_float("x", 0, 1), 5).ran == [3, 4]
 
 
@@ -293,6 +295,7 @@ def test_unpromising_trials_are_pruned_through_lightning(project, capsys):
     assert "PRUNED" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # ~20 s on a busy 2-core machine; the racing test above covers SQLite fast
 def test_two_worker_processes_on_sqlite_finish_exactly_n_trials(project):
     n = 4
     cmd = [sys.executable, "-m", "pipeline.tune", "train", "--model", "lstm", "--root", str(project),
@@ -345,6 +348,16 @@ def test_dvc_command_and_fragment_mean_the_same_as_apply(project, tmp_path):
     assert dvc_params == frag_params == applied
     assert applied.models["rnn"].stages[2].lr == 7.5e-4
     assert applied.models["rnn"].stages[0] == base.models["rnn"].stages[0]
+
+
+def test_fragment_lists_come_from_params_yaml_not_the_trial_profile(project):
+    # trials ran with the test profile (1 epoch per rnn stage); the fragment goes onto params.yaml
+    frag, cmd = write_best(project, "train-rnn", {"models.rnn.stages.0.lr": 1.5e-3}, 0.2)
+    stages = yaml.safe_load(frag.read_text())["models"]["rnn"]["stages"]
+    file_stages = load_params(project).models["rnn"].stages
+    assert stages[0] == {"lr": 1.5e-3, "weight_decay": file_stages[0].weight_decay, "epochs": file_stages[0].epochs}
+    assert [s["epochs"] for s in stages] == [s.epochs for s in file_stages] != [1, 1, 1]
+    assert cmd.read_text().splitlines()[-1] == "dvc exp run -S models.rnn.stages.0.lr=0.0015"
 
 
 def test_format_value_keeps_floats_exact_and_yaml_readable():

@@ -68,15 +68,19 @@ def postgres_url() -> Iterator[str]:
             info = pwd.getpwnam(user)
             os.chown(d, info.pw_uid, info.pw_gid)
     port = _free_port()
-    subprocess.run(_as_user([str(bindir / "initdb"), "-D", str(data), "-U", "tune", "--auth=trust",
-                             "-E", "UTF8", "--no-sync"], user),
-                   check=True, capture_output=True, text=True, timeout=120)
+    init = subprocess.run(_as_user([str(bindir / "initdb"), "-D", str(data), "-U", "tune", "--auth=trust",
+                                    "-E", "UTF8", "--no-sync"], user),
+                          capture_output=True, text=True, timeout=120, cwd=work)
+    if init.returncode != 0:
+        shutil.rmtree(work, ignore_errors=True)
+        pytest.fail(f"initdb failed ({bindir / 'initdb'} as {user or 'this user'}):\n{init.stderr[-2000:]}")
     opts = f"-h 127.0.0.1 -p {port} -k {sock} -c fsync=off -c max_connections=50"
     start = subprocess.run(_as_user([str(bindir / "pg_ctl"), "-D", str(data), "-o", opts, "-w", "-t", "60",
                                      "-l", str(data / "server.log"), "start"], user),
-                           capture_output=True, text=True, timeout=120)
+                           capture_output=True, text=True, timeout=120, cwd=work)
     if start.returncode != 0:
         log = (data / "server.log").read_text() if (data / "server.log").exists() else ""
+        shutil.rmtree(work, ignore_errors=True)
         pytest.fail(f"pg_ctl start failed:\n{start.stdout}\n{start.stderr}\n{log[-2000:]}")
     try:
         createdb = bindir / "createdb"
@@ -93,7 +97,7 @@ def postgres_url() -> Iterator[str]:
         yield f"postgresql://tune@127.0.0.1:{port}/tune"
     finally:
         subprocess.run(_as_user([str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast", "-w", "stop"], user),
-                       capture_output=True, timeout=120)
+                       capture_output=True, timeout=120, cwd=work)
         shutil.rmtree(work, ignore_errors=True)
 
 

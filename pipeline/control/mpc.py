@@ -128,8 +128,7 @@ class MpcController:
         self.f_r = np.zeros((n, 3))
         self.t = np.zeros(n)
         self.n = 0
-        self.decision_s: List[float] = []
-        self.plans: List[Plan] = []
+        self.decision_s: List[float] = []  # wall time of every decision, s
         self.p_x0 = 0.0
         self.p_table = 0.0
         self.p_center = 0.0
@@ -140,7 +139,6 @@ class MpcController:
         """Start a trial from ``obs`` with the board height and the sawing centre."""
         self.n = 0
         self.decision_s = []
-        self.plans = []
         self.planner.reset()
         self.p_x0 = float(obs.p[0])
         self.p_table, self.p_center = float(p_table), float(p_center)
@@ -171,7 +169,6 @@ class MpcController:
             t0 = time.perf_counter()
             plan = self.decide()
             self.decision_s.append(time.perf_counter() - t0)
-            self.plans.append(plan)
             self.current = plan.forces[0].numpy().astype(float)
         f_r = self.reference(p, self.current)
         self.f_r[i] = f_r

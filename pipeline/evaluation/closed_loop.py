@@ -162,7 +162,12 @@ class TrialRunner:
             stats = Path(stats_path) if stats_path is not None else DEFAULT_STATS
             if not stats.exists():
                 raise FileNotFoundError(f"{stats}: no normalisation statistics (run the preprocess stage)")
-            self.model, _info = load_model(model_dir)
+            self.model, info = load_model(model_dir)
+            if int(info["history_blocks"]) != params.preprocess.history_blocks:
+                raise ValueError(
+                    f"preprocess.history_blocks: {params.preprocess.history_blocks} but {model_dir} was trained "
+                    f"with {info['history_blocks']} history blocks"
+                )
             self.normalizer = Normalizer.load(stats)
         self._env = None
 
@@ -357,16 +362,29 @@ def write_trajectories(results: Sequence[TrialResult], path: Path,
 
 
 def trial_table(results: Sequence[TrialResult]) -> List[Dict[str, Any]]:
-    """One plain dict per trial (no arrays): outcome, metrics, timing."""
-    keys = ("class_name", "role", "trial", "seed", "controller", "outcome", "time_s", "time_to_cut_s",
-            "mean_cost", "saw_amplitude_mm", "n_decisions", "decision_ms_median", "wall_s")
+    """One plain dict per trial (no arrays, no wall-clock timings): outcome and metrics."""
+    keys = ("class_name", "role", "trial", "seed", "size", "controller", "outcome", "time_s", "time_to_cut_s",
+            "mean_cost", "saw_amplitude_mm", "n_decisions")
     return [{k: getattr(r, k) for k in keys} for r in results]
+
+
+def timing(results: Sequence[TrialResult]) -> Dict[str, Optional[float]]:
+    """Wall-clock figures of a run (machine-dependent, so printed, not written as metrics)."""
+    decisions = [r.decision_ms_median for r in results if r.decision_ms_median is not None]
+    wall = float(sum(r.wall_s for r in results))
+    simulated = float(sum(r.time_s for r in results))
+    return {
+        "decision_ms_median": float(np.median(decisions)) if decisions else None,
+        "wall_s_total": wall,
+        "wall_s_per_trial": wall / len(results) if results else None,
+        "wall_per_simulated_s": wall / simulated if simulated > 0 else None,
+    }
 
 
 def run_mpc_stage(params: Params, name: str, controller: str = "mpc", root: Path | str = ".") -> dict:
     """The ``mpc`` stage: run the trials, write ``metrics/mpc/<name>.json`` and
-    ``plots/mpc/<name>/`` (``trajectories.csv`` and ``trials.json``, the per-trial outcomes
-    with wall-clock timings, kept out of the metrics so that they stay reproducible)."""
+    ``plots/mpc/<name>/`` (``trajectories.csv``, ``trials.json`` the per-trial outcomes);
+    every output is reproducible, the wall-clock :func:`timing` is printed only."""
     root = Path(root)
     model_dir = root / "models" / name if controller == "mpc" else None
     if model_dir is not None and not model_dir.exists():
@@ -382,4 +400,5 @@ def run_mpc_stage(params: Params, name: str, controller: str = "mpc", root: Path
     plots = root / "plots" / "mpc" / name
     write_trajectories(results, plots / "trajectories.csv")
     (plots / "trials.json").write_text(json.dumps(trial_table(results), indent=1) + "\n")
+    print(f"{name}: timing {json.dumps(timing(results))}", file=sys.stderr)
     return metrics

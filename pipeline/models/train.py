@@ -114,7 +114,10 @@ def make_trainer(curriculum: Curriculum, callbacks: Sequence[pl.Callback] = (),
     epochs, no sanity validation; with ``ckpt_dir`` a ``last.ckpt`` after every epoch."""
     extra: List[pl.Callback] = []
     if ckpt_dir is not None:
-        extra.append(ModelCheckpoint(dirpath=ckpt_dir, save_last=True, save_top_k=0))
+        # save_top_k=1 without a monitor keeps the newest epoch; Lightning only refreshes
+        # last.ckpt when it saved a checkpoint that epoch (save_top_k=0 saves it only at the end)
+        extra.append(ModelCheckpoint(dirpath=ckpt_dir, filename="newest", save_last=True, save_top_k=1,
+                                     enable_version_counter=False))
     return pl.Trainer(
         max_epochs=curriculum.total_epochs, accelerator="cpu", devices=1, deterministic=True,
         logger=False, enable_progress_bar=False, enable_model_summary=False,

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
@@ -19,7 +20,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
-from pipeline.config import Params, ParamsError, load_params, to_dict
+from pipeline.config import Params, ParamsError, load_params
 from pipeline.tune.export import ExportError, apply_to_params, dvc_command, format_value, write_best
 from pipeline.tune.objectives import OBJECTIVES, PREREQUISITES, PrerequisiteError
 from pipeline.tune.runner import counts, run_worker
@@ -134,7 +135,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for name in ("lightning.pytorch", "lightning.fabric"):
         logging.getLogger(name).setLevel(logging.WARNING)
     try:
-        root, space, base, objective, study_name, url = prepare(args)
+        root, space, _budgeted, objective, study_name, url = prepare(args)
         storage = open_storage(url)
         study = optuna.create_study(
             study_name=study_name, storage=storage, load_if_exists=True, direction=space.direction,
@@ -151,6 +152,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     before = counts(study)
     print(f"[tune] study '{study_name}' in {display_url(url)}: {sum(before[s] for s in ('complete', 'pruned', 'fail'))}"
           f" of {n_trials} trials finished; tuning {', '.join(d.key for d in space.dimensions)}", flush=True)
+    signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops like Ctrl-C: the trial is recorded
     try:
         worker = run_worker(study, objective, n_trials, timeout_s=args.timeout, seed=args.seed,
                             make_sampler=space.make_sampler, on_trial=_print_trial)
@@ -172,7 +174,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"[tune]   {k} = {format_value(v)}")
     values = dict(summary["best_params"])
     try:
-        frag, cmd = write_best(root / "optuna", study_name, values, summary["best_value"], to_dict(base))
+        frag, cmd = write_best(root, study_name, values, summary["best_value"])
         print(f"[tune] wrote {frag.relative_to(root)} and {cmd.relative_to(root)}")
         print(f"[tune] apply with: {dvc_command(values)}")
         if args.apply:
@@ -182,6 +184,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     return 0
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
 
 
 def _record_setup(study: optuna.Study, args: argparse.Namespace, space: Space) -> None:

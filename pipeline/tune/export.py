@@ -19,7 +19,7 @@ import yaml
 from omegaconf import OmegaConf
 from ruamel.yaml import YAML
 
-from pipeline.config import PARAMS_FILE, ParamsError, params_from_layers
+from pipeline.config import PARAMS_FILE, ParamsError, load_params, params_from_layers, to_dict
 
 
 class ExportError(RuntimeError):
@@ -27,8 +27,9 @@ class ExportError(RuntimeError):
 
 
 def format_value(value: Any) -> str:
-    """YAML / override text of a tuned value; floats round-trip exactly and always carry a
-    dot (``1.0e-05``), which YAML 1.1 readers need to see a float."""
+    """YAML / override text (``load_params``, ``dvc exp run -S``, ``params.yaml``) of a
+    value; floats round-trip exactly and always carry a dot (``1.0e-05``), which YAML 1.1
+    readers need to see a float."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, float):
@@ -37,6 +38,8 @@ def format_value(value: Any) -> str:
             mantissa, exp = text.split("e")
             text = f"{mantissa}.0e{exp}"
         return text
+    if isinstance(value, (list, dict)):  # a whole list override (see spaces.to_overrides)
+        return yaml.safe_dump(value, default_flow_style=True, width=10_000).strip()
     if isinstance(value, str):
         return yaml.safe_dump(value, default_style=None).strip().removesuffix("...").strip()
     return str(value)
@@ -78,9 +81,15 @@ def dvc_command(values: Mapping[str, Any]) -> str:
     return "dvc exp run " + " ".join(f"-S {shlex.quote(f'{k}={format_value(v)}')}" for k, v in values.items())
 
 
-def write_best(out_dir: Path, study: str, values: Mapping[str, Any], value: float,
-               base_tree: Mapping[str, Any]) -> Tuple[Path, Path]:
-    """Write ``<study>-best.yaml`` (the fragment) and ``<study>-best.sh`` (the dvc command)."""
+def write_best(root: Path, study: str, values: Mapping[str, Any], value: float) -> Tuple[Path, Path]:
+    """Write ``root/optuna/<study>-best.yaml`` (the fragment) and ``<study>-best.sh`` (the
+    dvc command).  Lists in the fragment come from ``params.yaml`` itself, not from the
+    profiles / overrides / budget the trials ran with: the fragment goes onto the file."""
+    try:
+        base_tree = to_dict(load_params(root))
+    except ParamsError as exc:
+        raise ExportError(f"cannot export: {exc}") from None
+    out_dir = Path(root) / "optuna"
     out_dir.mkdir(parents=True, exist_ok=True)
     frag = out_dir / f"{study}-best.yaml"
     body = yaml.safe_dump(nested_fragment(values, base_tree), sort_keys=False, default_flow_style=False)

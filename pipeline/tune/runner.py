@@ -77,7 +77,8 @@ def run_worker(study: optuna.Study, objective: Objective, n_trials: int,
     ``seed`` and ``make_sampler``: trial ``n`` samples with ``make_sampler(trial_seed(seed, n))``,
     so a single worker is reproducible and parallel workers do not draw the same points.
     An exception in ``objective`` fails that trial (recorded, the loop goes on); a NaN or
-    infinite value fails it too.  KeyboardInterrupt fails the running trial and re-raises.
+    infinite value fails it too.  An interrupt (KeyboardInterrupt, SystemExit) fails the
+    running trial and raises KeyboardInterrupt.
     """
     with warnings.catch_warnings():
         # heartbeats with ask/tell are what optimize() does internally; optuna flags them
@@ -121,9 +122,12 @@ def _run_one(study: optuna.Study, trial: optuna.Trial, objective: Objective):
             value = float(objective(trial))
         except optuna.TrialPruned:
             return TrialState.PRUNED, None
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, SystemExit) as exc:
+            # Lightning turns Ctrl-C during fit into sys.exit(1): either way the worker stops,
+            # and the trial is recorded as failed rather than left RUNNING
+            trial.set_user_attr("fail_reason", "interrupted")
             study.tell(trial, state=TrialState.FAIL, skip_if_finished=True)
-            raise
+            raise KeyboardInterrupt from exc
         except Exception as exc:  # noqa: BLE001 - a failed trial is data, the study goes on
             trial.set_user_attr("fail_reason", f"{type(exc).__name__}: {exc}"[:2000])
             return TrialState.FAIL, None

@@ -21,6 +21,7 @@ and the entry before any study is created.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +31,7 @@ import optuna
 import yaml
 
 from pipeline.config import Params, ParamsError, load_params, to_dict
+from pipeline.tune.export import format_value
 
 KINDS = ("train", "mpc")
 OBJECTIVE_KEYS = {"train": {}, "mpc": {"failure_penalty": 1.0}}  # key -> minimum
@@ -89,7 +91,7 @@ class Space:
     objective: Dict[str, Any] = field(default_factory=dict)
 
     def budget_overrides(self) -> List[str]:
-        return [f"{k}={_override_value(v)}" for k, v in self.budget.items()]
+        return [f"{k}={format_value(v)}" for k, v in self.budget.items()]
 
     def make_sampler(self, seed: Optional[int]) -> optuna.samplers.TPESampler:
         return optuna.samplers.TPESampler(seed=seed, **self.sampler)
@@ -110,17 +112,6 @@ class Space:
 
 def default_space_file(root: Path, kind: str) -> Path:
     return Path(root) / "conf" / "tune" / f"{kind}.yaml"
-
-
-def _override_value(value: Any) -> str:
-    """A value as OmegaConf / DVC (-S) override text; floats keep full precision."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        return repr(value)
-    if isinstance(value, (list, dict)):
-        return yaml.safe_dump(value, default_flow_style=True, width=10_000).strip()
-    return str(value)
 
 
 def lookup(tree: Any, key: str) -> Any:
@@ -150,12 +141,12 @@ def to_overrides(values: Mapping[str, Any], base: Params) -> List[str]:
         parts = key.split(".")
         idx = next((i for i, p in enumerate(parts) if p.isdigit()), None)
         if idx is None:
-            plain.append(f"{key}={_override_value(value)}")
+            plain.append(f"{key}={format_value(value)}")
             continue
         prefix = ".".join(parts[:idx])
-        lst = lists.setdefault(prefix, [dict(x) if isinstance(x, dict) else x for x in lookup(tree, prefix)])
+        lst = lists.setdefault(prefix, copy.deepcopy(list(lookup(tree, prefix))))
         _set_in(lst, parts[idx:], value)
-    plain += [f"{prefix}={_override_value(lst)}" for prefix, lst in lists.items()]
+    plain += [f"{prefix}={format_value(lst)}" for prefix, lst in lists.items()]
     return plain
 
 
