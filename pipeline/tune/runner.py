@@ -25,7 +25,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import optuna
@@ -116,7 +116,7 @@ def _loop(study: optuna.Study, objective: Objective, n_trials: int, timeout_s: O
             on_trial(frozen, study)
 
 
-def _run_one(study: optuna.Study, trial: optuna.Trial, objective: Objective):
+def _run_one(study: optuna.Study, trial: optuna.Trial, objective: Objective) -> Tuple[TrialState, Optional[float]]:
     with get_heartbeat_thread(trial._trial_id, study._storage):
         try:
             value = float(objective(trial))
