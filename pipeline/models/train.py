@@ -21,6 +21,7 @@ import hashlib
 import json
 import logging
 import shutil
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -52,12 +53,18 @@ class CurveRecorder(pl.Callback):
     """Collects one row (from ``DynamicsModule.epoch_metrics``) of :data:`CURVE_COLUMNS` per epoch; its rows are saved in the
     checkpoint so a resumed run writes the whole curve."""
 
-    def __init__(self) -> None:
+    def __init__(self, label: str = "", progress: bool = False) -> None:
         self.rows: List[Dict[str, float]] = []
+        self.label, self.progress = label, progress
 
     def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         # read from the module (exact floats; this hook runs before the module logs train_loss)
-        self.rows.append({"epoch": trainer.current_epoch, **pl_module.epoch_metrics()})
+        row = {"epoch": trainer.current_epoch, **pl_module.epoch_metrics()}
+        self.rows.append(row)
+        if self.progress:  # Lightning's bar is off (it floods DVC logs); one line per epoch instead
+            print(f"{self.label} epoch {row['epoch'] + 1}/{trainer.max_epochs}: H={row['horizon']} "
+                  f"lr={row['lr']:.2e} train_loss={row['train_loss']:.4f} val_loss={row['val_loss']:.4f}",
+                  file=sys.stderr, flush=True)
 
     def state_dict(self) -> Dict[str, Any]:
         return {"rows": self.rows}
@@ -143,9 +150,11 @@ def train_variant(
     callbacks: Sequence[pl.Callback] = (),
     resume: bool = True,
     cache_dir: Path | str | None = None,
+    progress: bool = False,
 ) -> Dict[str, Any]:
     """Train variant ``name`` for ``seed``; save ``out_dir/model.pt`` and ``out_dir/curve.csv``.
 
+    ``progress`` prints one line per epoch to stderr (the stage; tuning keeps it off).
     ``callbacks`` are added to the Trainer (e.g. an Optuna pruning callback monitoring
     ``val_loss_h``).  ``resume``: continue from a matching checkpoint in ``cache_dir``
     (default ``.cache/train``); False starts afresh.
@@ -180,7 +189,7 @@ def train_variant(
         pl.seed_everything(seed, workers=True, verbose=False)
         model = build_model(cfg.arch, train_set.block_size)
         module = DynamicsModule(model, curriculum.phases[0].lr, curriculum.phases[0].weight_decay, H)
-        recorder = CurveRecorder()
+        recorder = CurveRecorder(f"{name} seed {seed}", progress=progress)
         trainer = make_trainer(curriculum, [recorder, *callbacks], ckpt_dir)
         trainer.fit(
             module,
@@ -225,6 +234,7 @@ def train_seeds(
         raise ValueError(f"train.seeds: needs at least one seed and no duplicates, got {seeds}")
     results = {}
     for seed in params.train.seeds:
-        results[seed] = train_variant(params, name, blocks_dir, Path(model_dir) / f"seed{seed}", seed)
+        results[seed] = train_variant(params, name, blocks_dir, Path(model_dir) / f"seed{seed}", seed,
+                                      progress=True)
     write_curve(curve_path, results[params.train.seeds[0]]["curve"])
     return results
