@@ -112,3 +112,23 @@ def test_block_windows_errors(tmp_path):
     np.savez(tmp_path / "nokeys.npz", blocks=np.zeros((10, 4, 9), np.float32))
     with pytest.raises(BlocksFormatError, match="missing trial_start"):
         BlockWindows(tmp_path / "nokeys.npz", 2, 2)
+
+
+@pytest.mark.parametrize("arch", ["lstm", "rnn"])
+def test_single_block_step_equals_the_sequence_layer(arch):
+    """The T = 1 fast path (per-layer cells) computes what nn.LSTM / nn.RNN compute."""
+    torch.manual_seed(0)
+    model = build_model(arch, 10)
+    x = torch.randn(7, 4, 90)
+    _, state = model(x[:, :3], None)
+    y_fast, s_fast = model(x[:, 3:], state)  # T = 1 with a state: the cell path
+    z = model.input_layer(x[:, 3:]).tanh() if arch == "lstm" else model.encoder(x[:, 3:])
+    seq_layer = model.lstm if arch == "lstm" else model.rnn
+    h_ref, s_ref = seq_layer(z, state)
+    out = model.output_layer if arch == "lstm" else model.decoder
+    torch.testing.assert_close(y_fast, out(h_ref), rtol=1e-5, atol=1e-6)
+    for a, b in zip(s_fast if arch == "lstm" else [s_fast], s_ref if arch == "lstm" else [s_ref]):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    # gradients flow through the fast path (training uses it in every recursive step)
+    y_fast.sum().backward()
+    assert all(p.grad is not None for p in seq_layer.parameters())

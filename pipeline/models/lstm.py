@@ -28,8 +28,32 @@ class LSTMDynamics(BlockDynamics):
 
     def forward(self, x: torch.Tensor, state: Optional[State] = None) -> Tuple[torch.Tensor, State]:
         z = torch.tanh(self.input_layer(x))
+        if x.shape[1] == 1 and state is not None:
+            h, state = self._step(z[:, 0], state)
+            return self.output_layer(h).unsqueeze(1), state
         h, state = self.lstm(z, state)
         return self.output_layer(h), state
+
+    def _step(self, z: torch.Tensor, state: State) -> Tuple[torch.Tensor, State]:
+        """One block through the stacked cells with ``nn.LSTM``'s own weights: ``z: B x 9M``.
+
+        The rollout's recursive steps are T = 1 calls; ``torch.lstm_cell`` per layer costs
+        about half of an ``nn.LSTM`` call at these sizes (its per-call overhead dominates),
+        and computes the same function (equal to float rounding, tested).
+        """
+        h0, c0 = state
+        hs, cs = [], []
+        inp = z
+        for layer in range(self.num_layers):
+            h, c = torch.lstm_cell(
+                inp, (h0[layer], c0[layer]),
+                getattr(self.lstm, f"weight_ih_l{layer}"), getattr(self.lstm, f"weight_hh_l{layer}"),
+                getattr(self.lstm, f"bias_ih_l{layer}"), getattr(self.lstm, f"bias_hh_l{layer}"),
+            )
+            hs.append(h)
+            cs.append(c)
+            inp = h
+        return inp, (torch.stack(hs), torch.stack(cs))
 
     def sizes(self) -> Dict[str, int]:
         return {"hidden_size": self.hidden_size, "num_layers": self.num_layers}

@@ -44,8 +44,26 @@ class RNNDynamics(BlockDynamics):
         self.decoder = _mlp([d_h, d_h, d_h, d_out], last_activation=False)
 
     def forward(self, x: torch.Tensor, state: Optional[State] = None) -> Tuple[torch.Tensor, State]:
-        h, state = self.rnn(self.encoder(x), state)
+        z = self.encoder(x)
+        if x.shape[1] == 1 and state is not None:
+            h, state = self._step(z[:, 0], state)
+            return self.decoder(h).unsqueeze(1), state
+        h, state = self.rnn(z, state)
         return self.decoder(h), state
+
+    def _step(self, z: torch.Tensor, state: State) -> Tuple[torch.Tensor, State]:
+        """One block through the stacked cells with ``nn.RNN``'s own weights (``z: B x d``):
+        the rollout's T = 1 steps, at about half the per-call overhead of ``nn.RNN``."""
+        hs = []
+        inp = z
+        for layer in range(self.num_layers):
+            inp = torch.rnn_tanh_cell(
+                inp, state[layer],
+                getattr(self.rnn, f"weight_ih_l{layer}"), getattr(self.rnn, f"weight_hh_l{layer}"),
+                getattr(self.rnn, f"bias_ih_l{layer}"), getattr(self.rnn, f"bias_hh_l{layer}"),
+            )
+            hs.append(inp)
+        return inp, torch.stack(hs)
 
     def sizes(self) -> Dict[str, int]:
         return {"hidden_size": self.hidden_size, "num_layers": self.num_layers}
