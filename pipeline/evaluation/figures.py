@@ -61,7 +61,11 @@ def mse_vs_horizon(curves: Sequence[Curve], path: Path | str, unit: str = "mm$^2
             ax.fill_between(c.horizon_s, c.mse - c.std, c.mse + c.std, color=line.get_color(), alpha=0.2)
     ax.set_xlabel("prediction horizon (s)")
     ax.set_ylabel(f"MSE of relative displacements ({unit})")
-    ax.grid(True, alpha=0.3)
+    # errors span orders of magnitude (the baseline grows ~100x over 15 blocks): log scale
+    # keeps the learned models apart; only when every value is positive
+    if all(np.all(np.asarray(c.mse) > 0) for c in curves):
+        ax.set_yscale("log")
+    ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
     _save(fig, Path(path))
