@@ -179,7 +179,7 @@ models:                      # one train/evaluate/mpc stage per variant; the pap
     curriculum: true
 
 train:
-  seeds: [0]                 # one run per variant keeps `dvc repro` near 9 min; [0, 1] adds the spread (about 19 min); the MPC uses the first
+  seeds: [0, 1]              # every variant trained and evaluated per seed: tables show mean ± std (default run ~15 min); the MPC uses the first
   horizon: 5                 # H in blocks
   epochs_per_horizon: 10
   final_epochs: 20
