@@ -132,3 +132,10 @@ def test_single_block_step_equals_the_sequence_layer(arch):
     # gradients flow through the fast path (training uses it in every recursive step)
     y_fast.sum().backward()
     assert all(p.grad is not None for p in seq_layer.parameters())
+
+
+def test_unreadable_blocks_file_is_named(tmp_path):
+    bad = tmp_path / "val.npz"
+    bad.write_bytes(b"not a zip archive")
+    with pytest.raises(BlocksFormatError, match=r"val\.npz: not a readable blocks file"):
+        BlockWindows(bad, history=2, horizon=2)

@@ -9,7 +9,7 @@ is gathered with one fancy index, so a DataLoader with a batch sampler (and
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterator, List, Optional, Sequence, Tuple
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -24,6 +24,40 @@ Window = Tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
 class BlocksFormatError(ValueError):
     """A blocks file is missing or malformed; the message names the file."""
+
+
+def load_blocks_file(path: Path | str, keys: Sequence[str] = REQUIRED_KEYS) -> Dict[str, np.ndarray]:
+    """Read and check a ``data/blocks/<split>.npz`` written by ``preprocess``.
+
+    The one check of the split format (existence, readability, the ``keys`` arrays,
+    ``blocks (NB, M, 9)``, ``trial_start`` offsets consistent with the trials); raises
+    :class:`BlocksFormatError` naming the file.  ``trial_start`` is returned as int64.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise BlocksFormatError(f"{path}: no blocks file (run the preprocess stage)")
+    keys = tuple(dict.fromkeys((*REQUIRED_KEYS, *keys)))
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise BlocksFormatError(f"{path}: missing {', '.join(missing)}")
+            arrays = {k: np.array(z[k]) for k in keys}
+    except BlocksFormatError:
+        raise
+    except Exception as exc:  # zip / npz errors
+        raise BlocksFormatError(f"{path}: not a readable blocks file ({exc})") from exc
+    blocks, trial_class = arrays["blocks"], arrays["trial_class"]
+    trial_start = arrays["trial_start"] = arrays["trial_start"].astype(np.int64)
+    if blocks.ndim != 3 or blocks.shape[-1] != N_FEATURES:
+        raise BlocksFormatError(f"{path}: blocks must be (NB, M, 9), got {blocks.shape}")
+    if (trial_start.ndim != 1 or len(trial_start) != len(trial_class) + 1 or trial_start[0] != 0
+            or trial_start[-1] != len(blocks) or np.any(np.diff(trial_start) < 0)):
+        raise BlocksFormatError(
+            f"{path}: trial_start must be non-decreasing offsets 0..{len(blocks)} with one more "
+            f"entry than trial_class ({len(trial_class)})"
+        )
+    return arrays
 
 
 def window_starts(trial_start: np.ndarray, length: int) -> Tuple[np.ndarray, np.ndarray]:
@@ -68,21 +102,8 @@ class BlockWindows(Dataset):
             raise ValueError(f"BlockWindows: history and horizon must be >= 1, got {history}, {horizon}")
         if max_samples < 0:
             raise ValueError(f"BlockWindows: max_samples must be >= 0, got {max_samples}")
-        if not path.exists():
-            raise BlocksFormatError(f"{path}: no blocks file (run the preprocess stage)")
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in REQUIRED_KEYS if k not in z.files]
-            if missing:
-                raise BlocksFormatError(f"{path}: missing {', '.join(missing)}")
-            blocks, trial_start, trial_class = z["blocks"], z["trial_start"].astype(np.int64), z["trial_class"]
-        if blocks.ndim != 3 or blocks.shape[-1] != N_FEATURES:
-            raise BlocksFormatError(f"{path}: blocks must be (NB, M, 9), got {blocks.shape}")
-        if (trial_start.ndim != 1 or len(trial_start) != len(trial_class) + 1 or trial_start[0] != 0
-                or trial_start[-1] != len(blocks) or np.any(np.diff(trial_start) < 0)):
-            raise BlocksFormatError(
-                f"{path}: trial_start must be non-decreasing offsets 0..{len(blocks)} with one more "
-                f"entry than trial_class ({len(trial_class)})"
-            )
+        arrays = load_blocks_file(path)
+        blocks, trial_start, trial_class = arrays["blocks"], arrays["trial_start"], arrays["trial_class"]
         self.path = path
         self.history, self.horizon = history, horizon
         self.block_size = blocks.shape[1]

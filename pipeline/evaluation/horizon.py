@@ -39,7 +39,7 @@ import torch
 
 from pipeline.config import Params
 from pipeline.data.blocks import FEATURES
-from pipeline.data.datasets import BlockWindows
+from pipeline.data.datasets import BlocksFormatError, BlockWindows, load_blocks_file
 from pipeline.data.normalise import Normalizer
 from pipeline.models.io import list_seeds, load_model
 from pipeline.models.rollout import rollout  # the one multi-step prediction
@@ -82,21 +82,13 @@ def model_predictor(model: torch.nn.Module) -> Predictor:
 
 # --------------------------------------------------------------------------- split files
 def check_split(path: Path | str) -> Path:
-    """Fail early, naming the file, if a ``data/blocks/<split>.npz`` is missing or malformed."""
-    path = Path(path)
-    if not path.exists():
-        raise EvaluationError(f"{path}: block split file not found (run the preprocess stage)")
+    """Fail early, naming the file, if a ``data/blocks/<split>.npz`` is missing or malformed
+    (the shared format check of :func:`load_blocks_file`, with every array evaluation reads)."""
     try:
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in SPLIT_ARRAYS if k not in z.files]
-            shape = z["blocks"].shape if "blocks" in z.files else None
-    except Exception as exc:  # zip / npz errors
-        raise EvaluationError(f"{path}: not a readable block split ({exc})") from exc
-    if missing:
-        raise EvaluationError(f"{path}: missing arrays {missing}")
-    if shape is None or len(shape) != 3 or shape[2] != 9:
-        raise EvaluationError(f"{path}: 'blocks' has shape {shape}, expected (NB, M, 9)")
-    return path
+        load_blocks_file(path, SPLIT_ARRAYS)
+    except BlocksFormatError as exc:
+        raise EvaluationError(str(exc)) from exc
+    return Path(path)
 
 
 def _trial_roles(split_npz: Path | str) -> np.ndarray:
