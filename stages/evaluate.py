@@ -7,15 +7,18 @@ Writes metrics/evaluate/<name>.json and plots/evaluate/<name>.csv.
 """
 
 import argparse
+import sys
 
 import torch
 
 from pipeline.config import load_params
+from pipeline.errors import ArgumentParser, cli
 from pipeline.evaluation.horizon import BASELINES, evaluate_variant
 
 
+@cli
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("name", nargs="?", help="model variant (a key of params.models)")
     group.add_argument("--baseline", choices=BASELINES, help="evaluate a baseline predictor instead")
@@ -31,4 +34,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

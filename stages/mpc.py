@@ -9,15 +9,18 @@ Writes metrics/mpc/<name>.json and plots/mpc/<name>/ (trajectories.csv, trials.j
 
 import argparse
 import json
+import sys
 
 import torch
 
 from pipeline.config import load_params
+from pipeline.errors import ArgumentParser, cli
 from pipeline.evaluation.closed_loop import run_mpc_stage
 
 
+@cli
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("name", nargs="?", help="model variant (a key of params.models)")
     group.add_argument("--baseline", choices=("tracking", "oracle"), help="run a baseline controller instead")
@@ -32,4 +35,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -11,13 +11,15 @@ import sys
 import torch
 
 from pipeline.config import load_params
+from pipeline.errors import ArgumentParser, cli
 from pipeline.models.train import train_seeds
 
 
+@cli
 def main() -> None:
-    if len(sys.argv) != 2:
-        sys.exit(__doc__)
-    name = sys.argv[1]
+    parser = ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("name", help="model variant (a key of params.models)")
+    name = parser.parse_args().name
     params = load_params()
     torch.set_num_threads(params.train.num_threads)
     results = train_seeds(params, name, "data/blocks", f"models/{name}", f"plots/train/{name}.csv")
@@ -27,4 +29,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

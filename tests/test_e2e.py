@@ -1,89 +1,102 @@
-"""End to end: ``dvc repro`` on a copy of the project with the small test profile."""
+"""End to end: ``dvc repro`` on a copy of the project with the small test profile, run the
+way a user runs it (Python's defaults: bytecode writing on)."""
 
 import json
-import os
-import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
+import yaml
+from project_copy import dvc, import_everything, make_copy, ran_stages
 
-from pipeline.config import PROJECT_ROOT, write_profiled_params
+from pipeline.config import load_params
+from pipeline.evaluation.report import fmt, fmt_mean_std
 
-COPY = ["pipeline", "stages", "conf", "dvc.yaml", "pyproject.toml", ".dvc/config", ".dvcignore", ".gitignore"]
-
-
-def _run(cmd, cwd, env):
-    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
-    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
-    return proc.stdout
+MODELS = ("rnn", "lstm", "lstm_c", "lstm_lr_c")
+# what editors and tools leave in source folders (each is in .dvcignore)
+JUNK = {"pipeline/sim/.env.py.swp": "x", "pipeline/data/collect.py~": "x", "pipeline/models/.DS_Store": "x",
+        "pipeline/control/.pytest_cache/v/cache/lastfailed": "{}", "pipeline/data/.mypy_cache/3.11/x.json": "{}",
+        "pipeline/models/.ruff_cache/CACHEDIR.TAG": "x", "pipeline/evaluation/.ipynb_checkpoints/a.ipynb": "{}",
+        "pipeline/sim/stray.pyc": "x"}
 
 
 @pytest.fixture(scope="module")
 def project(tmp_path_factory):
-    root = tmp_path_factory.mktemp("project")
-    for item in COPY:
-        src = PROJECT_ROOT / item
-        if not src.exists():
-            continue
-        dst = root / item
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        if src.is_dir():
-            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
-        else:
-            shutil.copy2(src, dst)
-    write_profiled_params(PROJECT_ROOT, ["test"], root / "params.yaml")
-    env = dict(os.environ, PYTHONPATH=str(root), DVC_NO_ANALYTICS="1")
-    _run(["git", "init", "-q"], root, env)
-    _run([sys.executable, "-m", "dvc", "repro"], root, env)
-    return root, env
+    root = make_copy(tmp_path_factory.mktemp("project"))
+    first = dvc(root, "repro").stdout
+    assert "collect@banana" in ran_stages(first)
+    return root
 
 
 def test_repro_writes_every_stage_output(project):
-    root, _ = project
+    root = project
     classes = sorted(p.name for p in (root / "data" / "trials").iterdir())
     assert len(classes) == 9
     for name in ("train", "val", "test"):
         assert (root / "data" / "blocks" / f"{name}.npz").exists()
     assert json.loads((root / "metrics" / "embedding.json").read_text())
-    for model in ("rnn", "lstm", "lstm_c", "lstm_lr_c"):
+    for model in MODELS:
         assert list((root / "models" / model).glob("seed*/model.pt")), model
         assert (root / "plots" / "train" / f"{model}.csv").exists()
         metrics = json.loads((root / "metrics" / "evaluate" / f"{model}.json").read_text())
         assert metrics
         mpc = json.loads((root / "metrics" / "mpc" / f"{model}.json").read_text())
         assert set(mpc["classes"]) == set(classes)
+
+
+def test_report_holds_this_runs_numbers(project):
+    """Each model's rows of the prediction and closed-loop tables carry the numbers of this
+    run's metrics files (a template label alone would not pass)."""
+    root = project
+    params = load_params(root)
     report = (root / "reports" / "report.md").read_text()
-    assert "LSTM-lr-c" in report
+    h = params.evaluate.test_horizon
+    for model in MODELS:
+        label = params.models[model].label
+        ev = json.loads((root / "metrics" / "evaluate" / f"{model}.json").read_text())
+        mean, std = ev[f"test_mse_h{h}_mm2"], ev[f"test_mse_h{h}_mm2_std"]
+        cells = [fmt_mean_std(mean[p], std.get(p)) for p in ("seen", "unseen", "total")]
+        assert all(c != "n/a" for c in cells), (model, cells)
+        assert f"| {label} | {' | '.join(cells)} |" in report, (model, cells)
+        o = json.loads((root / "metrics" / "mpc" / f"{model}.json").read_text())["overall"]
+        row = [fmt(o[k]) for k in ("trials", "success_rate", "mean_cost", "time_to_cut_s", "saw_amplitude_mm")]
+        assert f"| {label} | {' | '.join(row)} |" in report, (model, row)
+    assert "not run" not in report
 
 
-def test_second_repro_does_nothing(project):
-    root, env = project
-    out = _run([sys.executable, "-m", "dvc", "status"], root, env)
-    assert "changed" not in out, out
+def test_cache_survives_bytecode_editor_and_tool_files(project):
+    """After every module of the package is imported with bytecode writing on (what any CLI
+    call or test run does) and editors/tools left their files in the source folders (DVC
+    dependencies), no stage is changed and a second ``dvc repro`` runs nothing."""
+    root = project
+    import_everything(root)
+    for pkg in ("sim", "data", "models", "control", "evaluation"):
+        assert list((root / "pipeline" / pkg / "__pycache__").glob("*.pyc")), f"no bytecode in pipeline/{pkg}"
+    for rel, text in JUNK.items():
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_text(text)
+    try:
+        assert json.loads(dvc(root, "status", "--json").stdout) == {}
+        second = dvc(root, "repro").stdout
+        assert ran_stages(second) == [], second
+    finally:
+        for rel in JUNK:
+            (root / rel).unlink()
 
 
 def test_metrics_and_plots_are_visible_to_dvc(project):
-    root, env = project
-    out = _run([sys.executable, "-m", "dvc", "metrics", "show", "--json"], root, env)
+    out = dvc(project, "metrics", "show", "--json").stdout
     shown = json.dumps(json.loads(out))
     for name in ("embedding.json", "evaluate/lstm_lr_c.json", "mpc/lstm_lr_c.json"):
         assert name in shown, name
 
 
 def test_one_class_edit_reruns_only_that_class(project):
-    root, env = project
-    params_file = root / "params.yaml"
+    params_file = project / "params.yaml"
     original = params_file.read_text()
     try:
-        import yaml
-
         data = yaml.safe_load(original)
         data["classes"]["cake"]["material"]["stiffness"] *= 1.5
         params_file.write_text(yaml.safe_dump(data, sort_keys=False))
-        status = json.loads(_run([sys.executable, "-m", "dvc", "status", "--json"], root, env))
-        changed = set(status)
+        changed = set(json.loads(dvc(project, "status", "--json").stdout))
         assert "collect@cake" in changed
         assert not any(s.startswith("collect@") and s != "collect@cake" for s in changed), changed
     finally:

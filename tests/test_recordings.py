@@ -187,8 +187,8 @@ def test_cli_prints_a_summary_and_fails_cleanly(src, tmp_path, capsys):
     assert cli(["import", str(src), str(tmp_path / "out"), "-q"]) == 0
     out = capsys.readouterr().out
     assert "carrot" in out and "total" in out and "largest gap" in out
-    assert cli(["import", str(tmp_path / "missing"), str(tmp_path / "out")]) == 1
-    assert "recordings directory not found" in capsys.readouterr().err
+    assert cli(["import", str(tmp_path / "missing"), str(tmp_path / "out")]) == 2
+    assert capsys.readouterr().err == f"error: {tmp_path / 'missing'}: recordings directory not found\n"
 
 
 def test_imported_recordings_preprocess_with_roles_from_params(src, tmp_path):

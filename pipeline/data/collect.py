@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List
@@ -22,6 +20,7 @@ from typing import Dict, List
 import numpy as np
 from tqdm import tqdm
 
+from pipeline.atomic import atomic_write_json
 from pipeline.config import GainSet, Params, to_dict
 from pipeline.data.trial import save_trial
 
@@ -139,7 +138,5 @@ def collect_class(params: Params, class_name: str, out_dir: Path | str, progress
             bar.set_postfix(outcome=trial.meta.get("outcome"))
     finally:
         env.close()
-    tmp = out_dir / ".index.json.tmp"
-    tmp.write_text(json.dumps(index, indent=1))
-    os.replace(tmp, out_dir / "index.json")
+    atomic_write_json(out_dir / "index.json", index, indent=1)
     return paths

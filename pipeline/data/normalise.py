@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.atomic import atomic_write_json
 from pipeline.data.blocks import FEATURES, N_FEATURES
 
 
@@ -38,7 +39,7 @@ class Normalizer:
                 "features": ["dp_x", "dp_y", "dp_z", "fs_x", "fs_y", "fs_z", "fr_x", "fr_y", "fr_z"]}
 
     def save(self, path: Path | str) -> None:
-        Path(path).write_text(json.dumps(self.to_json(), indent=2))
+        atomic_write_json(path, self.to_json())
 
     @classmethod
     def load(cls, path: Path | str) -> "Normalizer":

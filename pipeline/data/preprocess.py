@@ -24,7 +24,6 @@ an interrupted run leaves the previous output (or none), never half of one.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
@@ -35,6 +34,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from pipeline.atomic import atomic_write_json, atomic_write_npz
 from pipeline.config import Params
 from pipeline.data.blocks import block_features
 from pipeline.data.collect import stable_seed
@@ -234,8 +234,8 @@ def build_split(trials: Sequence[TrialBlocks], normalizer: Normalizer, block_siz
 
 
 def save_split(data: SplitData, path: Path) -> None:
-    np.savez(path, blocks=data.blocks, trial_start=data.trial_start, trial_id=data.trial_id,
-             trial_class=data.trial_class, trial_role=data.trial_role)
+    atomic_write_npz(path, {"blocks": data.blocks, "trial_start": data.trial_start, "trial_id": data.trial_id,
+                            "trial_class": data.trial_class, "trial_role": data.trial_role})
 
 
 def load_split(path: Path | str) -> SplitData:
@@ -269,11 +269,7 @@ def _replace_dir(tmp: Path, out_dir: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def _write_json(path: Path, data: Dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+_write_json = atomic_write_json
 
 
 # --------------------------------------------------------------------------- the stage
@@ -320,7 +316,7 @@ def preprocess(
         for s in SPLITS:
             save_split(splits[s], tmp / f"{s}.npz")
         normalizer.save(tmp / "stats.json")
-        (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        atomic_write_json(tmp / "meta.json", meta)
         embedding = None
         if embedding_plot is not None and embedding_metrics is not None:
             # inside the try: a failing embedding leaves no new data/blocks either

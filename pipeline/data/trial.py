@@ -23,13 +23,13 @@ never leaves a half-written trial behind.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterator, List
 
 import numpy as np
+
+from pipeline.atomic import atomic_write_npz
 
 ARRAYS = ("t", "p", "f_s", "f_r", "p_d")
 OUTCOMES = ("success", "timeout", "torque_limit", "non_finite")
@@ -77,20 +77,8 @@ def save_trial(trial: Trial, path: Path | str) -> Path:
     """Write ``trial`` to ``path`` atomically."""
     path = Path(path)
     trial.validate(str(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez_compressed(
-            tmp,
-            **{k: np.asarray(getattr(trial, k), dtype=np.float64) for k in ARRAYS},
-            meta=np.array(json.dumps(trial.meta, sort_keys=True)),
-        )
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    arrays = {k: np.asarray(getattr(trial, k), dtype=np.float64) for k in ARRAYS}
+    return atomic_write_npz(path, {**arrays, "meta": np.array(json.dumps(trial.meta, sort_keys=True))}, compress=True)
 
 
 def load_trial(path: Path | str) -> Trial:

@@ -28,9 +28,9 @@ controller did, also when it failed).
 from __future__ import annotations
 
 import csv
+import io
 import json
 import multiprocessing as mp
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -40,6 +40,7 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
+from pipeline.atomic import atomic_write_json, atomic_write_text
 from pipeline.config import Params
 from pipeline.control.cost import cutting_cost
 from pipeline.data.collect import stable_seed
@@ -346,19 +347,15 @@ def summarize(results: Sequence[TrialResult]) -> dict:
 def write_trajectories(results: Sequence[TrialResult], path: Path,
                        classes: Sequence[str] = TRAJECTORY_CLASSES) -> Path:
     """CSV ``class, trial, t, p_y, p_z, f_r_y, f_r_z`` of the trials of ``classes``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(TRAJECTORY_COLUMNS)
-        for r in results:
-            if r.class_name not in classes:
-                continue
-            for row in zip(r.t, r.p_y, r.p_z, r.f_r_y, r.f_r_z):
-                w.writerow([r.class_name, r.trial] + [f"{v:.6g}" for v in row])
-    os.replace(tmp, path)
-    return path
+    fh = io.StringIO(newline="")
+    w = csv.writer(fh)
+    w.writerow(TRAJECTORY_COLUMNS)
+    for r in results:
+        if r.class_name not in classes:
+            continue
+        for row in zip(r.t, r.p_y, r.p_z, r.f_r_y, r.f_r_z):
+            w.writerow([r.class_name, r.trial] + [f"{v:.6g}" for v in row])
+    return atomic_write_text(path, fh.getvalue())
 
 
 def trial_table(results: Sequence[TrialResult]) -> List[Dict[str, Any]]:
@@ -395,10 +392,9 @@ def run_mpc_stage(params: Params, name: str, controller: str = "mpc", root: Path
     results = run_closed_loop(params, controller, model_dir, stats_path=root / DEFAULT_STATS, progress=True)
     metrics = summarize(results)
     out = root / "metrics" / "mpc" / f"{name}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    atomic_write_json(out, metrics)
     plots = root / "plots" / "mpc" / name
     write_trajectories(results, plots / "trajectories.csv")
-    (plots / "trials.json").write_text(json.dumps(trial_table(results), indent=1) + "\n")
+    atomic_write_text(plots / "trials.json", json.dumps(trial_table(results), indent=1) + "\n")
     print(f"{name}: timing {json.dumps(timing(results))}", file=sys.stderr)
     return metrics

@@ -118,9 +118,9 @@ def plot_embeddings(emb: Dict[str, np.ndarray], labels: np.ndarray, scores: Dict
         ax.set_yticks([])
     axes[1].legend(markerscale=3, fontsize=8, loc="best")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    from pipeline.evaluation.figures import save_png
+
+    save_png(fig, path, dpi=120)
 
 
 def _merge(parts: Sequence) -> SimpleNamespace:

@@ -6,6 +6,7 @@ same inputs give byte-identical files.
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -15,6 +16,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+from pipeline.atomic import atomic_write_bytes  # noqa: E402
 
 DPI = 120
 # no "Software" (matplotlib version) chunk: the image depends on the data only
@@ -44,10 +47,16 @@ class Trajectory:
     dashed: bool = False  # baselines
 
 
-def _save(fig: plt.Figure, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI, metadata=PNG_METADATA)
+def save_png(fig: plt.Figure, path: Path | str, dpi: int = DPI) -> Path:
+    """The one way the project writes a figure: a PNG without version metadata, atomically;
+    closes ``fig``."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, metadata=PNG_METADATA)
     plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+_save = save_png
 
 
 def mse_vs_horizon(curves: Sequence[Curve], path: Path | str, unit: str = "mm$^2$") -> None:

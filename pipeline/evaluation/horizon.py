@@ -29,14 +29,13 @@ import functools
 import io
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
 
+from pipeline.atomic import atomic_write_text
 from pipeline.config import Params
 from pipeline.data.blocks import FEATURES
 from pipeline.data.datasets import BlocksFormatError, BlockWindows, load_blocks_file
@@ -209,12 +208,7 @@ def _round(x: Optional[float]) -> Optional[float]:
     return None if x is None or not math.isfinite(x) else float(f"{x:.10g}")
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w", newline="") as f:
-        f.write(text)
-    os.replace(tmp, path)
+_write_atomic = atomic_write_text
 
 
 def summarise(

@@ -28,6 +28,7 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence
 
 import numpy as np
 
+from pipeline.atomic import atomic_write_text
 from pipeline.config import Params, ParamsError
 from pipeline.evaluation import figures
 
@@ -450,5 +451,5 @@ def write_report(params: Params, root: Path | str = ".", out_dir: Path | str = "
     lines += _sawing_section(params, run, out_dir)
     lines += _params_section(params, run, package_versions())
     md = out_dir / "report.md"
-    md.write_text("\n".join(lines).rstrip("\n") + "\n")
+    atomic_write_text(md, "\n".join(lines).rstrip("\n") + "\n")
     return md

@@ -7,13 +7,14 @@ holds the weights and ``info`` (``arch``, ``sizes``, ``name``, ``label``, ``seed
 
 from __future__ import annotations
 
-import os
+import io
 import re
 from pathlib import Path
 from typing import Any, Dict, List, Tuple
 
 import torch
 
+from pipeline.atomic import atomic_write_bytes
 from pipeline.models.base import BlockDynamics
 from pipeline.models.registry import build_model
 
@@ -36,12 +37,10 @@ def save_model(path: Path | str, model: BlockDynamics, info: Dict[str, Any]) -> 
     missing = [k for k in REQUIRED_INFO if k not in info]
     if missing:
         raise ValueError(f"save_model: info lacks {', '.join(missing)}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".pt.tmp")
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    torch.save({"info": info, "state_dict": state}, tmp)
-    os.replace(tmp, path)
-    return path
+    buf = io.BytesIO()
+    torch.save({"info": info, "state_dict": state}, buf)
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def list_seeds(model_dir: Path | str) -> List[int]:

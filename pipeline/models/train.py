@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import hashlib
+import io
 import json
 import logging
 import shutil
@@ -31,6 +32,7 @@ import lightning.pytorch as pl
 import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 
+from pipeline.atomic import atomic_write_text
 from pipeline.config import Params, to_dict
 from pipeline.data.datasets import BlockWindows, window_loader
 from pipeline.models.curriculum import Curriculum, phases_for
@@ -78,11 +80,12 @@ def write_curve(path: Path | str, rows: Sequence[Dict[str, float]], extra: Optio
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     extra = extra or {}
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=[*extra, *CURVE_COLUMNS])
-        w.writeheader()
-        for row in rows:
-            w.writerow({**extra, **row})
+    fh = io.StringIO(newline="")
+    w = csv.DictWriter(fh, fieldnames=[*extra, *CURVE_COLUMNS])
+    w.writeheader()
+    for row in rows:
+        w.writerow({**extra, **row})
+    atomic_write_text(path, fh.getvalue())
 
 
 def run_key(params: Params, name: str, blocks_dir: Path, seed: int) -> str:

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 
-from pipeline.data.recordings import RecordingFormatError, import_recordings
+from pipeline.data.recordings import import_recordings
+from pipeline.errors import ArgumentParser, cli
 
 
+@cli
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m pipeline.recordings",
+    parser = ArgumentParser(prog="python -m pipeline.recordings",
                                      description="Import real cutting recordings (ROS topic exports).")
     sub = parser.add_subparsers(dest="command", required=True)
     imp = sub.add_parser("import", help="convert SRC_DIR/DATE/NN topic exports into OUT_DIR/<object>/*.npz trials")
@@ -26,12 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     imp.add_argument("-q", "--quiet", action="store_true", help="no per-trial gap lines")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING, format="%(levelname)s: %(message)s")
-    try:
-        summary = import_recordings(args.src, args.out, rate_hz=args.rate, max_gap_s=args.max_gap_ms / 1e3,
-                                    min_segment_s=args.min_segment_s)
-    except (RecordingFormatError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    summary = import_recordings(args.src, args.out, rate_hz=args.rate, max_gap_s=args.max_gap_ms / 1e3,
+                                min_segment_s=args.min_segment_s)
     print(summary.text())
     return 0
 

@@ -14,10 +14,11 @@ from typing import List, Optional
 import numpy as np
 
 from pipeline.config import PROJECT_ROOT, ParamsError, load_params
+from pipeline.errors import ArgumentParser, cli
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m pipeline.sim", description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog="python -m pipeline.sim", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     t = sub.add_parser("trial", help="run one tracking trial and print its summary as JSON")
     t.add_argument("--object", required=True, help="class name (a key of classes: in params.yaml)")
@@ -30,6 +31,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+@cli
 def main(argv: Optional[List[str]] = None) -> int:
     args = _parser().parse_args(argv)
     try:

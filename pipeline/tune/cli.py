@@ -21,6 +21,7 @@ import optuna
 from optuna.trial import FrozenTrial, TrialState
 
 from pipeline.config import Params, ParamsError, load_params
+from pipeline.errors import ArgumentParser, cli
 from pipeline.tune.export import ExportError, apply_to_params, dvc_command, format_value, write_best
 from pipeline.tune.objectives import OBJECTIVES, PREREQUISITES, PrerequisiteError
 from pipeline.tune.runner import counts, run_worker
@@ -37,7 +38,7 @@ class UsageError(RuntimeError):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m pipeline.tune", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(prog="python -m pipeline.tune", description=__doc__.split("\n\n")[0])
     p.add_argument("kind", choices=KINDS, help="train: lr / weight decay / gamma vs validation MSE; "
                    "mpc: cost weights vs closed-loop time to cut")
     p.add_argument("--model", required=True, help="the model variant (a key of params.yaml models)")
@@ -129,6 +130,7 @@ def summarize(study: optuna.Study) -> Dict[str, Any]:
     return out
 
 
+@cli
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     optuna.logging.set_verbosity(optuna.logging.WARNING)

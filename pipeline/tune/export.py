@@ -9,9 +9,7 @@ params schema before it replaces the file (atomically).
 
 from __future__ import annotations
 
-import os
 import shlex
-import tempfile
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Tuple
 
@@ -19,6 +17,7 @@ import yaml
 from omegaconf import OmegaConf
 from ruamel.yaml import YAML
 
+from pipeline.atomic import atomic_write_text
 from pipeline.config import PARAMS_FILE, ParamsError, load_params, params_from_layers, to_dict
 
 
@@ -147,8 +146,5 @@ def apply_to_params(root: Path, values: Mapping[str, Any]) -> List[str]:
         params_from_layers([check])
     except ParamsError as exc:
         raise ExportError(f"{path}: the tuned values do not validate: {exc}") from None
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".params.", suffix=".yaml")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(new_text)
-    os.replace(tmp, path)
+    atomic_write_text(path, new_text)
     return [f"{k}: {old} -> {new}" for (line, s, e, old, new), k in zip(edits, values)]
