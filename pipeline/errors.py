@@ -14,9 +14,11 @@ traceback.  A stage or CLI gets this with two lines::
 
 What counts as bad input (:func:`user_message`):
 
-* :class:`ParamsError` and the project's other input-format errors: every ``ValueError``
-  or ``KeyError`` *raised by the project's own code* (``pipeline/``, ``stages/``), which
-  raises them only after checking its input, with a message naming the key or file;
+* :class:`ParamsError` and the project's other input-format errors (``ValueError``
+  subclasses defined in ``pipeline``: ``TrialFormatError``, ``ModelFormatError``, ...), and
+  every ``ValueError`` or ``KeyError`` *raised by the project's own code* (``pipeline/``,
+  ``stages/``), which raises them only after checking its input, with a message naming
+  the key or file;
 * ``FileNotFoundError`` from anywhere (the message names the file);
 * :class:`UserError`, for code that wants to say so explicitly.
 
@@ -68,8 +70,9 @@ def user_message(exc: BaseException) -> Optional[str]:
         if exc.filename is not None and exc.strerror:
             return f"{exc.filename}: {exc.strerror.lower()}"
         return str(exc)
+    project_error = type(exc).__module__.split(".")[0] in ("pipeline", "__main__")  # ParamsError, TrialFormatError...
     if isinstance(exc, UserError) or (isinstance(exc, (ValueError, KeyError))
-                                      and _raised_by_project(exc.__traceback__)):
+                                      and (project_error or _raised_by_project(exc.__traceback__))):
         if isinstance(exc, KeyError) and len(exc.args) == 1 and isinstance(exc.args[0], str):
             text = exc.args[0]  # str(KeyError) would quote it
         else:

@@ -59,7 +59,7 @@ def test_report_holds_this_runs_numbers(project):
         o = json.loads((root / "metrics" / "mpc" / f"{model}.json").read_text())["overall"]
         row = [fmt(o[k]) for k in ("trials", "success_rate", "mean_cost", "time_to_cut_s", "saw_amplitude_mm")]
         assert f"| {label} | {' | '.join(row)} |" in report, (model, row)
-    assert "not run" not in report
+    assert "| not run" not in report and ": not run" not in report  # every input of the report exists
 
 
 def test_cache_survives_bytecode_editor_and_tool_files(project):

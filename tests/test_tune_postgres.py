@@ -87,13 +87,12 @@ def postgres_url() -> Iterator[str]:
         if createdb.exists():
             subprocess.run([str(createdb), "-h", "127.0.0.1", "-p", str(port), "-U", "tune", "tune"],
                            check=True, capture_output=True, timeout=60)
-        else:  # the server alone: create the database through psycopg2
-            import psycopg2
+        else:  # the server alone: create the database through the installed driver
+            import psycopg
 
-            conn = psycopg2.connect(host="127.0.0.1", port=port, user="tune", dbname="postgres")
-            conn.autocommit = True
-            conn.cursor().execute("CREATE DATABASE tune")
-            conn.close()
+            with psycopg.connect(host="127.0.0.1", port=port, user="tune", dbname="postgres",
+                                 autocommit=True) as conn:
+                conn.execute("CREATE DATABASE tune")
         yield f"postgresql://tune@127.0.0.1:{port}/tune"
     finally:
         subprocess.run(_as_user([str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast", "-w", "stop"], user),
@@ -137,3 +136,27 @@ def test_racing_worker_processes_on_postgres_finish_exactly_n(postgres_url):
     assert len(done) == 30 and sorted(t.number for t in done) == list(range(30))
     assert all(t.state == TrialState.WAITING for t in trials if t.number >= 30)
     assert len({t.params["x"] for t in done}) == 30
+
+
+def test_the_plain_url_works_for_other_tools(postgres_url):
+    """``postgresql://`` as the README writes it, with no driver named: SQLAlchemy's default
+    driver is the one the project installs, so ``optuna-dashboard URL`` and ``optuna.load_study``
+    open the study the workers wrote."""
+    import sqlalchemy
+
+    assert "+" not in postgres_url.split("://")[0]
+    engine = sqlalchemy.create_engine(postgres_url)
+    with engine.connect() as conn:  # the default driver is importable and reaches the server
+        assert conn.execute(sqlalchemy.text("select 1")).scalar() == 1
+    engine.dispose()
+    assert normalize_url(postgres_url) == postgres_url  # nothing to rewrite
+    study = optuna.create_study(study_name="plain", storage=postgres_url, load_if_exists=True)
+    study.optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=2)
+    assert len(optuna.load_study(study_name="plain", storage=postgres_url).trials) == 2
+    try:
+        from optuna_dashboard._storage_url import get_storage  # what `optuna-dashboard URL` calls
+    except ImportError:
+        return  # the dashboard extra is not installed
+    loaded = get_storage(postgres_url)
+    sid = loaded.get_study_id_from_name("plain")
+    assert len(loaded.get_all_trials(sid)) == 2

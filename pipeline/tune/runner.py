@@ -29,9 +29,9 @@ from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import optuna
-from optuna.storages import fail_stale_trials
-from optuna.storages._heartbeat import get_heartbeat_thread, is_heartbeat_enabled  # as optimize() uses them
 from optuna.trial import FrozenTrial, TrialState
+
+from pipeline.tune import adapter  # Optuna's private API: only through this
 
 COUNTED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL, TrialState.RUNNING)
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
@@ -93,8 +93,7 @@ def _loop(study: optuna.Study, objective: Objective, n_trials: int, timeout_s: O
     result = WorkerResult()
     start = time.monotonic()
     while True:
-        if is_heartbeat_enabled(study._storage):
-            fail_stale_trials(study)  # a killed worker's RUNNING trial -> FAIL
+        adapter.fail_stale(study)  # a killed worker's RUNNING trial -> FAIL
         if _slots_taken(study) >= n_trials:
             return result
         if timeout_s is not None and time.monotonic() - start >= timeout_s:
@@ -103,7 +102,7 @@ def _loop(study: optuna.Study, objective: Objective, n_trials: int, timeout_s: O
         trial = study.ask()
         if _slots_taken(study, below=trial.number) >= n_trials:
             # lost the race for the last slot: give it back untouched (no params sampled)
-            study._storage.set_trial_state_values(trial._trial_id, TrialState.WAITING)
+            adapter.hand_back(study, trial)
             result.handed_back = trial.number
             return result
         if make_sampler is not None:
@@ -117,7 +116,7 @@ def _loop(study: optuna.Study, objective: Objective, n_trials: int, timeout_s: O
 
 
 def _run_one(study: optuna.Study, trial: optuna.Trial, objective: Objective) -> Tuple[TrialState, Optional[float]]:
-    with get_heartbeat_thread(trial._trial_id, study._storage):
+    with adapter.heartbeat(study, trial):
         try:
             value = float(objective(trial))
         except optuna.TrialPruned:

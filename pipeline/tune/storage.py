@@ -40,8 +40,10 @@ def display_url(url: str) -> str:
 
 
 def normalize_url(url: str) -> str:
-    """``postgresql://`` with the installed driver: SQLAlchemy >= 2.1 defaults to psycopg 3,
-    the project installs psycopg2 (``psycopg2-binary``)."""
+    """``postgresql://`` with an installed driver.  SQLAlchemy >= 2.1 defaults to psycopg 3,
+    which the project installs (``psycopg[binary]``), so the URL is kept as written and other
+    tools (``optuna-dashboard``, ``optuna``) open it too; only where psycopg 3 is missing and
+    psycopg2 is present is the driver named (``postgresql+psycopg2://``)."""
     check_url(url)
     parsed = sqlalchemy.engine.make_url(url)
     if parsed.drivername == "postgresql" and importlib.util.find_spec("psycopg") is None \
@@ -80,7 +82,7 @@ def probe(url: str, timeout_s: float = 5.0) -> None:
                                           connect_args={"connect_timeout": int(max(1, timeout_s))})
     except ImportError as exc:
         raise StorageError(f"--storage: no PostgreSQL driver for {display_url(url)} ({exc}); "
-                           "pip install psycopg2-binary") from None
+                           "pip install 'psycopg[binary]'") from None
     try:
         with engine.connect():
             pass
