@@ -1,5 +1,6 @@
 """The params schema refuses bad input with one message naming the dotted key."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -30,26 +31,40 @@ def test_test_profile_is_valid():
     assert params.train.final_epochs == 1
 
 
+# the README ("Params"): an unknown key, a wrong type or an impossible value stops with one
+# message naming the dotted key; each case with its whole message
 @pytest.mark.parametrize(
-    "override, key",
+    "override, message",
     [
-        ("sim.no_such_key=1", "sim.no_such_key"),
-        ("sim.substeps=many", "sim.substeps"),
-        ("classes.cake.gains.cls.descent_rate=-0.001", "classes.cake.gains.cls.descent_rate"),
-        ("classes.eggplant.gains.cls.ka=[0.003,-0.1,0.003]", "classes.eggplant.gains.cls.ka"),
-        ("classes.cake.size.height=[-0.01,0.02]", "classes.cake.size.height"),
-        ("classes.cake.shape=sphere", "classes.cake.shape"),
-        ("classes.cake.material.mu_kinetic=0.9", "classes.cake.material.mu_kinetic"),
-        ("collect.train_trials=33", "collect.train_trials"),
-        ("mpc.horizon=40", "mpc.horizon"),
-        ("models.lstm.gamma=0.5", "models.lstm.gamma"),
-        ("mpc.sampling.fz=[5.0,1.0]", "mpc.sampling.fz"),
+        ("sim.no_such_key=1", "sim.no_such_key: Key 'no_such_key' not in 'SimConfig'"),
+        ("sim.substeps=many", "sim.substeps: Value 'many' of type 'str' could not be converted to Integer"),
+        ("classes.cake.gains.cls.descent_rate=-0.001", "classes.cake.gains.cls.descent_rate: must be > 0, got -0.001"),
+        ("classes.eggplant.gains.cls.ka=[0.003,-0.1,0.003]", "classes.eggplant.gains.cls.ka: must be > 0, got -0.1"),
+        ("classes.cake.size.height=[-0.01,0.02]", "classes.cake.size.height: must be > 0, got -0.01"),
+        ("classes.cake.shape=sphere", "classes.cake.shape: 'sphere' is not one of cylinder, box, shell"),
+        ("classes.cake.material.mu_kinetic=0.9",
+         "classes.cake.material.mu_kinetic: 0.9 exceeds mu_static 0.15 (static friction must be >= kinetic)"),
+        ("collect.train_trials=33", "collect.train_trials: is 33 but classes.*.trials.train add up to 34"),
+        ("mpc.horizon=40", "mpc.horizon: 40 exceeds preprocess.max_horizon (15)"),
+        ("models.lstm.gamma=0.5", "models.lstm.gamma: learning-rate decay needs curriculum: true"),
+        ("mpc.sampling.fz=[5.0,1.0]", "mpc.sampling.fz: min 5.0 must be below max 1.0"),
     ],
 )
-def test_bad_values_name_the_key(override, key):
+def test_bad_values_name_the_key(override, message):
     with pytest.raises(ParamsError) as err:
         load_params(PROJECT_ROOT, overrides=[override])
-    assert str(err.value).startswith(key), str(err.value)
+    assert str(err.value) == message
+
+
+def test_the_readme_example_is_the_real_message():
+    """The README's example error is what the schema says, word for word."""
+    readme = (PROJECT_ROOT / "README.md").read_text()
+    m = re.search(r"one message naming\s+the dotted key, e\.g\. `([\w.]+): (must be > 0, got (-?[\d.]+))`", readme)
+    assert m, "README: the Params section's example error is gone"
+    key, _, value = m.groups()
+    with pytest.raises(ParamsError) as err:
+        load_params(PROJECT_ROOT, overrides=[f"{key}={value}"])
+    assert str(err.value) == f"{m.group(1)}: {m.group(2)}"
 
 
 def _write(tmp_path: Path, data: dict) -> Path:
