@@ -134,7 +134,10 @@ def test_tracking_baseline_runs_the_same_trials(params):
     (r,) = run_closed_loop(short, "tracking", None, classes=["cake"], trials_per_class=1, workers=1)
     spec = plan_trials(short, ["cake"], 1)[0]
     assert r.controller == "tracking" and r.seed == spec.seed and r.size == spec.size
-    assert r.outcome in ("success", "timeout") and r.time_s <= 1.0 + 1e-6
+    # 1 s of simulated time cannot bring the knife from sim.start_clearance above the cake
+    # through it at the general gains' descent rate: the trial must end by the timeout
+    assert (short.sim.start_clearance + spec.size["height"]) / short.collect.general_gains.descent_rate > 1.0
+    assert r.outcome == "timeout" and r.time_s == pytest.approx(1.0, abs=2 / short.sim.control_hz)
     assert np.isfinite(r.mean_cost) and r.n_decisions == 0
 
 

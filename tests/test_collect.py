@@ -58,8 +58,16 @@ def test_collect_is_deterministic_and_complete(params, tmp_path):
         for key in ("t", "p", "f_s", "f_r", "p_d"):
             np.testing.assert_array_equal(getattr(ta, key), getattr(tb, key))
         assert ta.meta == tb.meta
-        assert ta.meta["class"] == "cake" and ta.meta["outcome"] in (
-            "success", "timeout", "torque_limit", "non_finite")
+        # the test profile stops a trial at sim.collect_timeout_s = 6 s, before the desired
+        # trajectory can reach the board ((start clearance + height) / descent rate > 6 s):
+        # every cake trial must end by that timeout, having cut into the object meanwhile
+        m = ta.meta
+        needs_s = (params.sim.start_clearance + m["size"]["height"]) / m["gains"]["descent_rate"]
+        assert needs_s > params.sim.collect_timeout_s, needs_s
+        assert m["class"] == "cake" and m["outcome"] == "timeout", m["outcome"]
+        assert m["time_to_board_s"] is None
+        assert ta.t[-1] == pytest.approx(params.sim.collect_timeout_s, abs=2 / params.sim.control_hz)
+        assert ta.p[0, 2] - ta.p[-1, 2] > 0.005  # the knife went down more than 5 mm
         assert len(ta) > 100
     # no temporary files are left behind
     assert not [f for f in (tmp_path / "a").iterdir() if f.name.startswith(".")]
