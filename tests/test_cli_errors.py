@@ -187,3 +187,40 @@ def test_argument_errors_are_one_line(capsys):
         parser.parse_args(["--n", "x"])
     assert exc.value.code == 2
     assert capsys.readouterr().err == "error: prog: argument --n: invalid int value: 'x'\n"
+
+
+# ---------------------------------------------------------------- python -m pipeline.bench
+def test_bench_help_describes_each_benchmark(capsys):
+    from pipeline.bench import ENTRIES
+    from pipeline.bench.__main__ import build_parser
+
+    parser, modules = build_parser()
+    assert set(modules) == set(ENTRIES)
+    text = parser.format_help()
+    for name, mod in modules.items():
+        first = " ".join(mod.__doc__.strip().splitlines()[0].split())
+        assert name in text and first[:40] in " ".join(text.split()), name
+    with pytest.raises(SystemExit) as exc:
+        parser.parse_args(["sim", "--help"])
+    assert exc.value.code == 0
+    assert "real-time factor" in capsys.readouterr().out
+
+
+def test_bench_exits_non_zero_when_a_benchmark_fails(monkeypatch, capsys):
+    from pipeline.bench import __main__ as bench
+    from pipeline.bench import preprocess
+
+    def broken(args):
+        raise RuntimeError("the peer diverged")
+
+    monkeypatch.setattr(preprocess, "run", broken)
+    assert bench.main(["preprocess"]) == bench.EXIT_FAILED
+    assert capsys.readouterr().err == "error: bench preprocess failed: RuntimeError: the peer diverged\n"
+    monkeypatch.setattr(preprocess, "run", lambda args: {"steps_per_s": 1.0})
+    monkeypatch.setattr(preprocess, "describe", lambda r: "fine")
+    monkeypatch.setattr(preprocess, "failures", lambda r: ["steps_per_s 1.0 < 1e5"], raising=False)
+    assert bench.main(["preprocess", "--json"]) == bench.EXIT_FAILED
+    out = capsys.readouterr()
+    assert out.out == '{"steps_per_s": 1.0}\n' and out.err == "error: bench preprocess failed: steps_per_s 1.0 < 1e5\n"
+    monkeypatch.setattr(preprocess, "failures", lambda r: [])
+    assert bench.main(["preprocess"]) == 0
