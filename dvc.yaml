@@ -182,6 +182,34 @@ stages:
     outs:
       - plots/mpc/tracking
 
+  mpc_push:
+    cmd: python stages/mpc.py --baseline push
+    deps:
+      - stages/mpc.py
+      - pipeline/control/damping.py
+      - pipeline/sim
+      - pipeline/evaluation/closed_loop.py
+      - pipeline/config.py
+      - pipeline/data/collect.py
+    params:
+      - mpc.push
+      - mpc.ka
+      - mpc.kp_x
+      - mpc.seed
+      - mpc.trials_per_class
+      - mpc.timeout_s
+      - mpc.workers
+      - mpc.sampling.fz
+      - mpc.horizon
+      - mpc.cost
+      - sim
+      - classes
+      - preprocess.block_size
+    metrics:
+      - metrics/mpc/push.json
+    outs:
+      - plots/mpc/push
+
   report:
     cmd: python stages/report.py
     deps:

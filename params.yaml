@@ -19,7 +19,10 @@ sim:
   knife_y: 0.0
   board_thickness: 0.02
   # force law constants shared by all classes (docs/materials.md)
-  indent_factor: 0.02        # kappa: indentation stiffness = E kappa L_edge
+  indent_factor: 1.0         # kappa: wedge contact stiffness = E kappa L_edge (O(1), docs/materials.md)
+  blade_stiffness: 1.5e4     # N/m: blade + wrist sensor + arm in series with the contact
+  rate_speed: 0.002          # m/s: v0 of the fracture resistance's rate dependence R0 (1 + v/v0)^n
+  rate_exponent: 0.3         # n of the rate dependence (0: rate independent)
   xi_max: 1.0                # cap on the slice/push ratio
   push_speed_floor: 1.0e-4   # m/s
   stick_stiffness: 3000.0    # N/m stick spring of the flank friction
@@ -51,7 +54,7 @@ classes:
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.005, 0.005, 0.005], descent_rate: 0.0025, saw_amplitude: 0.010, saw_frequency: 0.4}
       object_jitter: 0.2
-    trials: {train: 6, val: 3, test_repetitions: 2}
+    trials: {train: 5, val: 2, test_repetitions: 2}
   pepper:
     split: seen
     shape: shell
@@ -61,7 +64,7 @@ classes:
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.003, saw_amplitude: 0.015, saw_frequency: 0.6}
       object_jitter: 0.2
-    trials: {train: 6, val: 3, test_repetitions: 2}
+    trials: {train: 5, val: 2, test_repetitions: 2}
   cucumber:
     split: seen
     shape: cylinder
@@ -71,7 +74,7 @@ classes:
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.0022, saw_amplitude: 0.015, saw_frequency: 0.5}
       object_jitter: 0.2
-    trials: {train: 6, val: 3, test_repetitions: 2}
+    trials: {train: 5, val: 3, test_repetitions: 2}
   cake:
     split: seen
     shape: box
@@ -81,7 +84,7 @@ classes:
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.006, 0.006, 0.006], descent_rate: 0.0035, saw_amplitude: 0.005, saw_frequency: 0.2}
       object_jitter: 0.2
-    trials: {train: 6, val: 2, test_repetitions: 2}
+    trials: {train: 5, val: 2, test_repetitions: 2}
   eggplant:
     split: seen
     shape: cylinder
@@ -102,6 +105,16 @@ classes:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.0022, saw_amplitude: 0.015, saw_frequency: 0.5}
       object_jitter: 0.2
     trials: {train: 5, val: 2, test_repetitions: 0}
+  carrot:                    # the shared recordings' seen class (docs/materials.md: literature + replay)
+    split: seen
+    shape: cylinder
+    size: {width: [0.025, 0.035], height: [0.025, 0.035], length: [0.10, 0.15], wall: [0.002, 0.003]}
+    material: {flesh_toughness: 250.0, skin_toughness: 300.0, skin_thickness: 0.0005, stiffness: 6.0e6,
+               mu_static: 0.5, mu_kinetic: 0.35, flank_pressure: 4000.0, damping: 5.0}
+    gains:
+      cls: {kp: [2.0, 2.0, 2.0], ka: [0.005, 0.005, 0.005], descent_rate: 0.002, saw_amplitude: 0.020, saw_frequency: 0.6}
+      object_jitter: 0.2
+    trials: {train: 4, val: 2, test_repetitions: 0}
   cheese:
     split: unseen
     shape: box
@@ -219,6 +232,10 @@ mpc:
     warm_start: true
     noise_std: [5.0, 5.0]
     per_block: false         # false: each candidate holds one f_r over the horizon (the paper's 25 inputs)
+  push:                      # the constant-push baseline (stage mpc_push): f_r = (X stiffness, 0, F), Ka = mpc.ka
+    forces: [4.0, 8.0, 12.0, 16.0, 20.0]   # N; the top of sampling.fz is added
 
 report:
   sawing_classes: [cake, eggplant]   # Fig. 4: a soft and a stiff class
+  stiff_classes: [eggplant, pepper, potato, lemon]   # push table: a constant push should fail on these
+  soft_classes: [cake, banana, cheese]               # ... and cut these

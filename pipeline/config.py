@@ -137,7 +137,10 @@ class SimConfig:
     knife_y: float = _f(0.0)
     board_thickness: float = _f(0.02, gt=0)
     # force law (pipeline/sim/force_law.py, docs/materials.md)
-    indent_factor: float = _f(0.02, gt=0)  # kappa: indentation stiffness = E kappa L_edge
+    indent_factor: float = _f(1.0, gt=0)  # kappa: wedge contact stiffness = E kappa L_edge
+    blade_stiffness: float = _f(1.5e4, gt=0)  # N/m, blade + wrist + arm compliance in series with the contact
+    rate_speed: float = _f(0.002, gt=0)  # m/s, v0 of the rate dependence R0 (1 + v/v0)^n
+    rate_exponent: float = _f(0.3, ge=0)  # n of the rate dependence (0: rate independent)
     xi_max: float = _f(2.0, ge=0)  # cap on the slice/push ratio xi (a real edge is not ideal)
     push_speed_floor: float = _f(1.0e-4, gt=0)  # m/s, floor of |v_push| in xi
     stick_stiffness: float = _f(3000.0, gt=0)  # N/m, the flanks' stick spring before slipping
@@ -241,6 +244,9 @@ class EvaluateConfig:
 class ReportConfig:
     # the paper's Fig. 4: sawing trajectories on a soft and a stiff class (names in classes)
     sawing_classes: List[str] = _f(factory=lambda: ["cake", "eggplant"])
+    # the push-ladder table: a constant push should fail on the stiff classes, cut the soft ones
+    stiff_classes: List[str] = _f(factory=lambda: ["eggplant", "pepper", "potato", "lemon"])
+    soft_classes: List[str] = _f(factory=lambda: ["cake", "banana", "cheese"])
 
 
 # --------------------------------------------------------------------------- mpc
@@ -272,6 +278,13 @@ class SamplingConfig:
 
 
 @dataclass
+class PushConfig:
+    """The constant-push baseline (stage ``mpc_push``): f_r = (X stiffness, 0, F) for each F."""
+
+    forces: List[float] = _f(factory=lambda: [4.0, 8.0, 12.0, 16.0, 20.0], gt=0)  # N; + the top of sampling.fz
+
+
+@dataclass
 class MpcConfig:
     planner: str = _f("shooting", choices=("shooting", "cem", "mppi", "oracle"))
     n_candidates: int = _f(25, ge=1)
@@ -289,6 +302,7 @@ class MpcConfig:
     baseline_tracking: bool = True  # also run the tracking controller with general gains
     cost: CostConfig = field(default_factory=CostConfig)
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    push: PushConfig = field(default_factory=PushConfig)
 
 
 @dataclass
@@ -371,6 +385,12 @@ def _check_rules(p: Params) -> None:
                 f"classes.{name}.size.width: {s.width[1]} m is not shorter than the blade "
                 f"(sim.knife_length = {p.sim.knife_length} m)"
             )
+    for key in ("stiff_classes", "soft_classes"):
+        for c in getattr(p.report, key):
+            if c not in p.classes:
+                raise ParamsError(f"report.{key}: '{c}' is not a key of classes")
+    if not p.mpc.push.forces:
+        raise ParamsError("mpc.push.forces: needs at least one force")
     seen = [n for n, c in p.classes.items() if c.split == "seen"]
     if p.preprocess.source == "sim":
         if not seen:

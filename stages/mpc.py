@@ -3,6 +3,7 @@
     python stages/mpc.py NAME                    # MPC with models/NAME
     python stages/mpc.py --baseline tracking     # the tracking controller, collect.general_gains
     python stages/mpc.py --baseline oracle       # the planner scored by the simulator (slow)
+    python stages/mpc.py --baseline push         # constant pushes f_r = (X stiffness, 0, F), F in mpc.push.forces
 
 Writes metrics/mpc/<name>.json and plots/mpc/<name>/ (trajectories.csv, trials.json).
 """
@@ -13,19 +14,23 @@ import json
 import torch
 
 from pipeline.config import load_params
-from pipeline.evaluation.closed_loop import run_mpc_stage
+from pipeline.evaluation.closed_loop import run_mpc_stage, run_push_stage
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("name", nargs="?", help="model variant (a key of params.models)")
-    group.add_argument("--baseline", choices=("tracking", "oracle"), help="run a baseline controller instead")
+    group.add_argument("--baseline", choices=("tracking", "oracle", "push"), help="run a baseline controller instead")
     args = parser.parse_args()
     params = load_params()
     if args.name is not None and args.name not in params.models:
         parser.error(f"models.{args.name}: no such model variant (known: {', '.join(params.models)})")
     torch.set_num_threads(params.train.num_threads)
+    if args.baseline == "push":
+        metrics = run_push_stage(params)
+        print(f"push: best force per class {json.dumps(metrics['best_force'], sort_keys=True)}")
+        return
     name = args.baseline or args.name
     metrics = run_mpc_stage(params, name, controller=args.baseline or "mpc")
     print(f"{name}: {json.dumps(metrics['overall'])}")

@@ -42,9 +42,10 @@ import torch
 
 from pipeline.config import Params
 from pipeline.control.cost import cutting_cost
+from pipeline.control.damping import damping_command, reference_force
 from pipeline.data.collect import stable_seed
 
-CONTROLLERS = ("mpc", "tracking", "oracle")
+CONTROLLERS = ("mpc", "tracking", "oracle", "push")
 METRIC_KEYS = ("success_rate", "mean_cost", "time_to_cut_s", "saw_amplitude_mm", "trials")
 TRAJECTORY_CLASSES = ("cake", "eggplant")  # the report's sawing figure (soft vs stiff)
 TRAJECTORY_COLUMNS = ("class", "trial", "t", "p_y", "p_z", "f_r_y", "f_r_z")
@@ -143,15 +144,46 @@ def saw_amplitude_mm(p: np.ndarray, object_top_z: float) -> float:
     return float(0.5 * (y.max() - y.min()) * 1000.0)
 
 
+class PushController:
+    """The constant-push baseline (no model, no sawing): holds ``f_r = (X stiffness, 0, F)`` and records ``t (N,)``, ``p, f_s, f_r (N x 3)``."""
+
+    def __init__(self, ka: float, kp_x: float, force: float, p0: np.ndarray, max_steps: int) -> None:
+        self.ka = np.full(3, float(ka))
+        self.kp = np.array([float(kp_x), 0.0, 0.0])
+        self.force = float(force)
+        self.p_x0 = float(p0[0])
+        self.t = np.zeros(max_steps)
+        self.p, self.f_s, self.f_r = (np.zeros((max_steps, 3)) for _ in range(3))
+        self.n = 0
+
+    def record(self, obs) -> np.ndarray:
+        """Store ``obs`` and its reference force; returns ``f_r`` (``3``, N)."""
+        i = self.n
+        p = np.asarray(obs.p, dtype=float)
+        f_r = reference_force(p, np.array([self.p_x0, p[1], p[2]]), np.zeros(3), self.kp, self.ka)
+        f_r[1], f_r[2] = 0.0, self.force
+        self.t[i], self.p[i], self.f_s[i], self.f_r[i] = float(obs.t), p, obs.f_s, f_r
+        self.n = i + 1
+        return f_r
+
+    def command(self, obs) -> np.ndarray:
+        """Record ``obs`` and return ``u = Ka (f_s - f_r)`` (``3``, m/s)."""
+        f_r = self.record(obs)
+        return damping_command(obs.f_s, f_r, self.ka)
+
+
 class TrialRunner:
     """Runs trials of one controller in this process: one env, the model loaded once."""
 
     def __init__(self, params: Params, controller: str, model_dir: Optional[Path],
-                 stats_path: Optional[Path] = None) -> None:
+                 stats_path: Optional[Path] = None, push_force: Optional[float] = None) -> None:
         if controller not in CONTROLLERS:
             raise ValueError(f"controller: '{controller}' is not one of {', '.join(CONTROLLERS)}")
+        if controller == "push" and push_force is None:
+            raise ValueError("run_closed_loop: controller 'push' needs push_force")
         self.params = params
         self.controller = controller
+        self.push_force = None if push_force is None else float(push_force)
         self.model = self.normalizer = None
         if controller == "mpc":
             if model_dir is None:
@@ -188,6 +220,8 @@ class TrialRunner:
         wall = time.perf_counter()
         if self.controller == "tracking":
             res = self._tracking(spec)
+        elif self.controller == "push":
+            res = self._push(spec)
         else:
             res = self._mpc(spec)
         res.wall_s = time.perf_counter() - wall
@@ -247,6 +281,21 @@ class TrialRunner:
         return self._result(spec, ctrl.t[:n], ctrl.p[:n], ctrl.f_r[:n], str(outcome),
                             float(obs.t) if outcome == "success" else None, ctrl.decision_s)
 
+    def _push(self, spec: TrialSpec) -> TrialResult:
+        """The constant-push baseline: ``f_r = (X set-point stiffness, 0, F)``, ``Ka = mpc.ka``."""
+        params, env = self.params, self.env
+        n_max = int(round(params.mpc.timeout_s * params.sim.control_hz))
+        obs = env.reset(spec.class_name, params.classes[spec.class_name], spec.size, spec.seed,
+                        start_clearance=params.sim.start_clearance, timeout_s=params.mpc.timeout_s)
+        ctrl = PushController(params.mpc.ka, params.mpc.kp_x, float(self.push_force), obs.p, n_max + 1)
+        while not obs.done and ctrl.n < n_max:
+            obs = env.step(ctrl.command(obs))
+        ctrl.record(obs)  # the final observation
+        outcome = str(obs.outcome) if obs.done else "timeout"
+        n = ctrl.n
+        return self._result(spec, ctrl.t[:n], ctrl.p[:n], ctrl.f_r[:n], outcome,
+                            float(obs.t) if outcome == "success" else None, [])
+
     def _tracking(self, spec: TrialSpec) -> TrialResult:
         from pipeline.sim.tracking import run_tracking_trial
 
@@ -264,9 +313,10 @@ class TrialRunner:
 _WORKER: Dict[str, TrialRunner] = {}
 
 
-def _init_worker(params: Params, controller: str, model_dir: Optional[Path], stats_path: Optional[Path]) -> None:
+def _init_worker(params: Params, controller: str, model_dir: Optional[Path], stats_path: Optional[Path],
+                 push_force: Optional[float] = None) -> None:
     torch.set_num_threads(1)  # each worker one core; results identical to a 1-worker run
-    _WORKER["runner"] = TrialRunner(params, controller, model_dir, stats_path)
+    _WORKER["runner"] = TrialRunner(params, controller, model_dir, stats_path, push_force)
 
 
 def _run_in_worker(spec: TrialSpec) -> TrialResult:
@@ -282,6 +332,7 @@ def run_closed_loop(
     workers: int | None = None,
     stats_path: Path | None = None,
     progress: bool = False,
+    push_force: float | None = None,
 ) -> list[TrialResult]:
     """Run the closed-loop trials of ``controller`` (``mpc`` | ``tracking`` | ``oracle``).
 
@@ -289,22 +340,24 @@ def run_closed_loop(
     ``data/blocks/stats.json``) are needed by ``mpc``.  ``workers`` processes (default
     ``mpc.workers``; spawn, each with its own pybullet DIRECT client and one torch thread)
     run independent trials; the results, in :func:`plan_trials` order, do not depend on it.
-    ``progress`` prints one line per finished trial to stderr.
+    ``progress`` prints one line per finished trial to stderr; ``push_force`` (N) is the
+    constant f_r.z of the ``push`` controller.
     """
     specs = plan_trials(params, classes, trials_per_class)
     n_workers = max(1, min(params.mpc.workers if workers is None else int(workers), len(specs)))
     if n_workers == 1:
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # the same arithmetic as in a worker
-        runner = TrialRunner(params, controller, model_dir, stats_path)
+        runner = TrialRunner(params, controller, model_dir, stats_path, push_force)
         try:
             return [_report(runner.run(s), i, len(specs), progress) for i, s in enumerate(specs)]
         finally:
             runner.close()
             torch.set_num_threads(threads)
-    TrialRunner(params, controller, model_dir, stats_path)  # fail on bad input before spawning
+    TrialRunner(params, controller, model_dir, stats_path, push_force)  # fail on bad input before spawning
     ctx = mp.get_context("spawn")
-    with ctx.Pool(n_workers, initializer=_init_worker, initargs=(params, controller, model_dir, stats_path)) as pool:
+    with ctx.Pool(n_workers, initializer=_init_worker,
+                  initargs=(params, controller, model_dir, stats_path, push_force)) as pool:
         return [_report(r, i, len(specs), progress)
                 for i, r in enumerate(pool.imap(_run_in_worker, specs, chunksize=1))]
 
@@ -401,4 +454,52 @@ def run_mpc_stage(params: Params, name: str, controller: str = "mpc", root: Path
     write_trajectories(results, plots / "trajectories.csv")
     (plots / "trials.json").write_text(json.dumps(trial_table(results), indent=1) + "\n")
     print(f"{name}: timing {json.dumps(timing(results))}", file=sys.stderr)
+    return metrics
+
+
+# --------------------------------------------------------------------------- push baseline
+def push_forces(params: Params) -> List[float]:
+    """The push ladder: ``mpc.push.forces`` plus the top of the MPC's f_z box, sorted, unique (N)."""
+    return sorted({float(f) for f in params.mpc.push.forces} | {float(params.mpc.sampling.fz[1])})
+
+
+def force_key(force: float) -> str:
+    """The metrics key of a push force: ``4``, ``12.5``."""
+    return f"{float(force):g}"
+
+
+def summarize_push(by_force: Dict[float, Sequence[TrialResult]]) -> dict:
+    """``{"forces", "by_force": {F: {class: {success_rate, time_to_cut_s, trials}}},
+    "best_force": {class: {force_n, success_rate, time_to_cut_s}}}``: the best force of a
+    class has the highest success rate, then the shortest time to cut, then the smallest F."""
+    table: Dict[str, Dict[str, Dict[str, Any]]] = {}
+    best: Dict[str, Dict[str, Any]] = {}
+    for force in sorted(by_force):
+        per_class = summarize(by_force[force])["classes"]
+        row = {c: {k: m[k] for k in ("success_rate", "time_to_cut_s", "trials")} for c, m in per_class.items()}
+        table[force_key(force)] = row
+        for c, m in row.items():
+            rank = (-m["success_rate"], m["time_to_cut_s"] if m["time_to_cut_s"] is not None else float("inf"))
+            if c not in best or rank < best[c]["_rank"]:
+                best[c] = {"force_n": float(force), "success_rate": m["success_rate"],
+                           "time_to_cut_s": m["time_to_cut_s"], "_rank": rank}
+    for m in best.values():
+        del m["_rank"]
+    return {"forces": [float(f) for f in sorted(by_force)], "by_force": table, "best_force": best}
+
+
+def run_push_stage(params: Params, root: Path | str = ".") -> dict:
+    """The ``mpc_push`` stage: the constant push of every force of :func:`push_forces` on the
+    MPC's trials (:func:`plan_trials`); writes ``metrics/mpc/push.json`` and
+    ``plots/mpc/push/trials.json`` (every trial's outcome, per force)."""
+    root = Path(root)
+    by_force = {f: run_closed_loop(params, "push", None, progress=True, push_force=f) for f in push_forces(params)}
+    metrics = summarize_push(by_force)
+    out = root / "metrics" / "mpc" / "push.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    plots = root / "plots" / "mpc" / "push"
+    plots.mkdir(parents=True, exist_ok=True)
+    trials = {force_key(f): trial_table(rs) for f, rs in by_force.items()}
+    (plots / "trials.json").write_text(json.dumps(trials, indent=1) + "\n")
     return metrics

@@ -1,7 +1,10 @@
 """``python -m pipeline.sim trial --object CLASS [--no-saw] [--seed N] [--set key=value ...] [--gui] [--render FILE.gif]``
+``python -m pipeline.sim replay TRIAL.npz [--object CLASS] [--json] [--plot out.png] [--set key=value ...]``
 
-Runs one tracking trial with the class's gains on a sampled object and prints one JSON
-object (outcome, time to the board, peak force, mean descent, max torque ratio, ...).
+``trial`` runs one tracking trial with the class's gains on a sampled object and prints one
+JSON object (outcome, time to the board, peak force, mean descent, max torque ratio, ...).
+``replay`` drives the simulated knife with a real recording's f_r(t) and Ka
+(pipeline/sim/replay.py) and prints one JSON object ``{real, sim, rmse_p_z_mm, rmse_f_z_n}``.
 """
 
 from __future__ import annotations
@@ -27,7 +30,44 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--gui", action="store_true", help="show the pybullet GUI")
     t.add_argument("--render", metavar="FILE.gif", help="write an animated GIF (CPU renderer, a frame every 0.1 s)")
     t.add_argument("--root", default=str(PROJECT_ROOT), help="project root holding params.yaml")
+    r = sub.add_parser("replay", help="replay a real recording's f_r(t) and Ka in the simulator")
+    r.add_argument("trial_file", metavar="TRIAL.npz", help="a trial imported with python -m pipeline.recordings import")
+    r.add_argument("--object", help="class to simulate (default: the recording's class)")
+    r.add_argument("--json", action="store_true", help="print the JSON object on one line (default: indented)")
+    r.add_argument("--plot", metavar="OUT.png", help="write p_z(t) and f_z(t), real vs simulated")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="params override (repeatable)")
+    r.add_argument("--root", default=str(PROJECT_ROOT), help="project root holding params.yaml")
     return parser
+
+
+def _replay(args: argparse.Namespace, params) -> int:
+    from pipeline.data.trial import TrialFormatError, load_trial
+    from pipeline.sim import replay
+
+    if args.plot and not args.plot.lower().endswith(".png"):
+        print(f"error: --plot {args.plot}: the file must end in .png", file=sys.stderr)
+        return 2
+    try:
+        trial = load_trial(args.trial_file)
+        name = args.object or trial.object_class
+        if name not in params.classes:
+            raise ValueError(f"classes.{name}: no such class for {args.trial_file} "
+                             f"(have {', '.join(params.classes)}); use --object")
+        replay.recording_ka(trial, args.trial_file)
+    except (TrialFormatError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        r = replay.run_replay(params, trial, name, where=args.trial_file)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = replay.compare(r)
+    if args.plot:
+        replay.plot_replay(r, args.plot)
+        out["plot"] = args.plot
+    print(json.dumps(out, sort_keys=True, indent=None if args.json else 2))
+    return 0
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -37,6 +77,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     except ParamsError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if args.command == "replay":
+        return _replay(args, params)
     if args.object not in params.classes:
         print(f"error: classes.{args.object}: no such class (have {', '.join(params.classes)})", file=sys.stderr)
         return 2

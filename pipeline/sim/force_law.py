@@ -5,13 +5,19 @@ in the cutting plane (world Y along the blade, Z up) it returns the force the ob
 the board exert on the knife.  The effects, each a small pure function below:
 
 * **elastic indentation** before fracture: the edge sinks ``delta`` below the fracture
-  front and the material pushes back with ``k delta``, ``k = E * kappa * L_mat``
-  (``E`` = ``material.stiffness``, ``kappa`` = ``sim.indent_factor`` the blade's effective
-  loaded width per depth; for a hollow ``shell`` scaled by ``(wall / half height)^2``, a thin
-  wall bends before it breaks);
+  front and the material pushes back with ``k delta``: the wedge's contact stiffness
+  ``k_c = E * kappa * L_mat`` (``E`` = ``material.stiffness``, ``kappa`` = ``sim.indent_factor``
+  of order one for a wedge pressed into a half-space; for a hollow ``shell`` scaled by
+  ``(wall / half height)^2``, a thin wall bends before it breaks) in series with the
+  compliance of the blade, wrist sensor and arm ``sim.blade_stiffness`` ``k_b``:
+  ``k = k_c k_b / (k_c + k_b)``.  A crack therefore starts after ~``G / (E kappa)`` +
+  ``F / k_b`` of travel: a few mm at most on every class;
 * a **fracture front** that advances once that push exceeds the fracture resistance
   ``R = G_flesh (L_mat - L_skin) + G_skin L_skin`` (toughness x engaged edge length; the
-  engaged length is the cross-section's chord at the edge's depth);
+  engaged length is the cross-section's chord at the edge's depth), **rate dependent**:
+  ``R(v) = R0 (1 + v / v0)^n`` with ``v`` the crack (downward edge) speed, ``v0`` =
+  ``sim.rate_speed`` and ``n`` = ``sim.rate_exponent`` (food cutting forces grow with the
+  cutting speed), so a fast push is not cheaper than a slow one;
 * a **skin** of higher toughness: until the front has passed ``skin_thickness`` the whole
   engaged edge presses on intact skin (the puncture peak); a shell's wall is cut twice;
 * the **slice/push** reduction: with ``xi = |v_slice| / |v_push|`` the push needed to
@@ -42,6 +48,17 @@ from pipeline.sim.objects import CrossSection
 def fracture_resistance(l_mat: float, l_skin: float, g_flesh: float, g_skin: float) -> float:
     """Push force (N) to advance the fracture front: toughness x engaged edge length."""
     return g_flesh * (l_mat - l_skin) + g_skin * l_skin
+
+
+def rate_factor(v_crack: float, v0: float, n: float) -> float:
+    """Rate dependence of the fracture resistance: ``(1 + v / v0)^n`` for the crack speed
+    ``v`` >= 0 (m/s); 1 for a standing or retreating edge."""
+    return (1.0 + v_crack / v0) ** n if v_crack > 0.0 else 1.0
+
+
+def indentation_stiffness(k_contact: float, k_blade: float) -> float:
+    """The wedge's contact stiffness in series with the blade/arm compliance (N/m)."""
+    return k_contact * k_blade / (k_contact + k_blade) if k_contact > 0.0 else 0.0
 
 
 def push_reduction(xi: float) -> float:
@@ -117,6 +134,8 @@ class ForceLaw:
         if section.shape == "shell":
             kappa *= (wall / (0.5 * section.height)) ** 2
         self.k_per_len = float(m.stiffness) * kappa  # N/m per m of engaged edge
+        self.k_blade = float(sim.blade_stiffness)
+        self.rate_v0, self.rate_n = float(sim.rate_speed), float(sim.rate_exponent)
         self.mu_s, self.mu_k = float(m.mu_static), float(m.mu_kinetic)
         self.p_flank = float(m.flank_pressure)
         self.c_visc = float(m.damping)
@@ -154,9 +173,10 @@ class ForceLaw:
                 else:
                     if st.front < self.skin_t:
                         l_skin = l_mat  # the intact skin is draped over the whole engaged edge
-                    k = self.k_per_len * l_mat
+                    k = indentation_stiffness(self.k_per_len * l_mat, self.k_blade)
                     xi = slice_push_ratio(st.vy, -st.vz, self.v_floor, self.xi_max)
-                    limit = fracture_resistance(l_mat, l_skin, self.g_flesh, self.g_skin) * push_reduction(xi)
+                    limit = (fracture_resistance(l_mat, l_skin, self.g_flesh, self.g_skin) * push_reduction(xi)
+                             * rate_factor(-st.vz, self.rate_v0, self.rate_n))
                     f_el = k * delta
                     if f_el > limit:  # the front advances so the edge force stays at the threshold
                         st.front = depth - limit / k
