@@ -23,8 +23,8 @@ sim:
   blade_stiffness: 1.5e4     # N/m: blade + wrist sensor + arm in series with the contact
   rate_speed: 0.002          # m/s: v0 of the fracture resistance's rate dependence R0 (1 + v/v0)^n
   rate_exponent: 0.3         # n of the rate dependence (0: rate independent)
-  xi_max: 1.0                # cap on the slice/push ratio
-  push_speed_floor: 1.0e-4   # m/s
+  xi_max: 1.5                # cap on the slice/push ratio
+  push_speed_floor: 1.0e-3   # m/s: slicing slower than this does not count (sensor-noise jiggle is not sawing)
   stick_stiffness: 3000.0    # N/m stick spring of the flank friction
   slice_filter_s: 0.05       # s: xi from the edge velocity low-passed over this time
   board_stiffness: 1.0e4     # N/m
@@ -59,7 +59,7 @@ classes:
     split: seen
     shape: shell
     size: {width: [0.060, 0.080], height: [0.060, 0.075], length: [0.07, 0.09], wall: [0.005, 0.007]}
-    material: {flesh_toughness: 150.0, skin_toughness: 400.0, skin_thickness: 0.001, stiffness: 1.1e7,
+    material: {flesh_toughness: 150.0, skin_toughness: 850.0, skin_thickness: 0.001, stiffness: 1.1e7,
                mu_static: 0.8, mu_kinetic: 0.3, flank_pressure: 1500.0, damping: 3.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.003, saw_amplitude: 0.015, saw_frequency: 0.6}
@@ -109,7 +109,7 @@ classes:
     split: seen
     shape: cylinder
     size: {width: [0.025, 0.035], height: [0.025, 0.035], length: [0.10, 0.15], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 250.0, skin_toughness: 300.0, skin_thickness: 0.0005, stiffness: 6.0e6,
+    material: {flesh_toughness: 400.0, skin_toughness: 400.0, skin_thickness: 0.0005, stiffness: 6.0e6,
                mu_static: 0.5, mu_kinetic: 0.35, flank_pressure: 4000.0, damping: 5.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.005, 0.005, 0.005], descent_rate: 0.002, saw_amplitude: 0.020, saw_frequency: 0.6}
@@ -129,8 +129,8 @@ classes:
     split: unseen
     shape: cylinder
     size: {width: [0.050, 0.065], height: [0.040, 0.055], length: [0.08, 0.11], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 150.0, skin_toughness: 160.0, skin_thickness: 0.001, stiffness: 2.0e6,
-               mu_static: 0.6, mu_kinetic: 0.4, flank_pressure: 4500.0, damping: 6.0}
+    material: {flesh_toughness: 180.0, skin_toughness: 160.0, skin_thickness: 0.001, stiffness: 2.0e6,
+               mu_static: 0.6, mu_kinetic: 0.4, flank_pressure: 4000.0, damping: 6.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.002, saw_amplitude: 0.020, saw_frequency: 0.6}
       object_jitter: 0.2
@@ -139,8 +139,8 @@ classes:
     split: unseen
     shape: cylinder
     size: {width: [0.050, 0.060], height: [0.050, 0.060], length: [0.06, 0.08], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 40.0, skin_toughness: 400.0, skin_thickness: 0.003, stiffness: 8.0e5,
-               mu_static: 0.7, mu_kinetic: 0.45, flank_pressure: 2000.0, damping: 5.0}
+    material: {flesh_toughness: 40.0, skin_toughness: 700.0, skin_thickness: 0.004, stiffness: 8.0e5,
+               mu_static: 0.7, mu_kinetic: 0.45, flank_pressure: 3000.0, damping: 5.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.002, saw_amplitude: 0.020, saw_frequency: 0.7}
       object_jitter: 0.2

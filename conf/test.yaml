@@ -13,6 +13,7 @@ classes:
   cake: {trials: {train: 1, val: 1, test_repetitions: 1}}
   eggplant: {trials: {train: 1, val: 1, test_repetitions: 0}}
   zucchini: {trials: {train: 1, val: 0, test_repetitions: 0}}
+  carrot: {trials: {train: 0, val: 0, test_repetitions: 0}}
   cheese: {trials: {test_repetitions: 1}}
   potato: {trials: {test_repetitions: 0}}
   lemon: {trials: {test_repetitions: 0}}

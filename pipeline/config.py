@@ -141,8 +141,8 @@ class SimConfig:
     blade_stiffness: float = _f(1.5e4, gt=0)  # N/m, blade + wrist + arm compliance in series with the contact
     rate_speed: float = _f(0.002, gt=0)  # m/s, v0 of the rate dependence R0 (1 + v/v0)^n
     rate_exponent: float = _f(0.3, ge=0)  # n of the rate dependence (0: rate independent)
-    xi_max: float = _f(2.0, ge=0)  # cap on the slice/push ratio xi (a real edge is not ideal)
-    push_speed_floor: float = _f(1.0e-4, gt=0)  # m/s, floor of |v_push| in xi
+    xi_max: float = _f(1.5, ge=0)  # cap on the slice/push ratio xi (a real edge is not ideal)
+    push_speed_floor: float = _f(1.0e-3, gt=0)  # m/s, floor of |v_push| in xi (slower slicing is not sawing)
     stick_stiffness: float = _f(3000.0, gt=0)  # N/m, the flanks' stick spring before slipping
     slice_filter_s: float = _f(0.05, gt=0)  # s, low-pass of the edge velocity in xi
     board_stiffness: float = _f(1.0e4, gt=0)  # N/m, the board under the edge
