@@ -79,7 +79,7 @@ classes:
     split: seen
     shape: box
     size: {width: [0.050, 0.070], height: [0.040, 0.060], length: [0.08, 0.12], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 8.0, skin_toughness: 15.0, skin_thickness: 0.002, stiffness: 5.0e3,
+    material: {flesh_toughness: 8.0, skin_toughness: 15.0, skin_thickness: 0.002, stiffness: 8.0e3,
                mu_static: 0.15, mu_kinetic: 0.12, flank_pressure: 100.0, damping: 1.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.006, 0.006, 0.006], descent_rate: 0.0035, saw_amplitude: 0.005, saw_frequency: 0.2}

@@ -5,7 +5,7 @@ import pytest
 
 from pipeline.config import PROJECT_ROOT, MaterialConfig, load_params
 from pipeline.sim.force_law import (
-    ForceLaw, fracture_resistance, push_reduction, slice_push_ratio, stick_slip,
+    ForceLaw, fracture_resistance, indentation_stiffness, push_reduction, rate_factor, slice_push_ratio, stick_slip,
 )
 from pipeline.sim.objects import CrossSection
 
@@ -73,15 +73,57 @@ def _law(sim, **material):
 def test_indentation_then_fracture_at_toughness_times_edge(sim):
     law = _law(sim, flesh_toughness=100.0, skin_toughness=100.0, skin_thickness=0.0, stiffness=1e6,
                mu_static=0.0, mu_kinetic=0.0, flank_pressure=0.0, damping=0.0)
-    k = 1e6 * sim.indent_factor * 0.05
-    # Elastic: 0.5 mm into the top, no fracture yet.
-    _, fz = law(0.0, 0.06 - 0.0005, 0.0, -0.002)
-    assert fz == pytest.approx(k * 0.0005) and law.state.front == 0.0
-    # Push on: the force saturates at toughness x edge length and the front advances.
-    for depth in np.linspace(0.0005, 0.02, 50):
+    k = indentation_stiffness(1e6 * sim.indent_factor * 0.05, sim.blade_stiffness)
+    assert k == pytest.approx(1.0 / (1.0 / (1e6 * sim.indent_factor * 0.05) + 1.0 / sim.blade_stiffness))
+    # Elastic: 0.1 mm into the top, no fracture yet (the edge at rest: no rate term).
+    _, fz = law(0.0, 0.06 - 0.0001, 0.0, 0.0)
+    assert fz == pytest.approx(k * 0.0001) and law.state.front == 0.0
+    # Push on: the force saturates at toughness x edge length x the rate factor, the front advances.
+    for depth in np.linspace(0.0001, 0.02, 400):
         _, fz = law(0.0, 0.06 - depth, 0.0, -0.002)
-    assert fz == pytest.approx(100.0 * 0.05)
-    assert law.state.front == pytest.approx(0.02 - 5.0 / k)
+    limit = 100.0 * 0.05 * rate_factor(0.002, sim.rate_speed, sim.rate_exponent)
+    assert fz == pytest.approx(limit, rel=1e-3)
+    assert law.state.front == pytest.approx(0.02 - limit / k, rel=1e-3)
+
+
+def test_rate_factor():
+    assert rate_factor(0.0, 0.002, 0.3) == 1.0 and rate_factor(-0.01, 0.002, 0.3) == 1.0
+    assert rate_factor(0.002, 0.002, 0.3) == pytest.approx(2 ** 0.3)
+    assert rate_factor(0.02, 0.002, 0.0) == 1.0
+
+
+def _push_force_at(sim, material, speed, depth=0.02, steps=2000):
+    """The edge force after pushing a mid-size box of ``material`` to ``depth`` at ``speed`` (m/s)."""
+    law = _law(sim, **material)
+    dt = depth / steps
+    for i in range(1, steps + 1):
+        _, fz = law(0.0, 0.06 - i * dt, 0.0, -speed)
+    return fz
+
+
+def test_cutting_resistance_grows_with_speed(sim):
+    """Pushing 10x faster (1 -> 10 mm/s, the recordings' descent range) needs more force, never less."""
+    kw = dict(flesh_toughness=100.0, skin_toughness=100.0, skin_thickness=0.0, stiffness=1e6,
+              mu_static=0.5, mu_kinetic=0.3, flank_pressure=1000.0, damping=5.0)
+    slow, fast = (_push_force_at(sim, kw, v) for v in (0.001, 0.01))
+    assert fast > 1.3 * slow
+
+
+def test_crack_starts_within_a_few_mm_on_every_class():
+    """Pushing into each class's mid-size object, the fracture front moves before 3 mm of indentation
+    (6 mm for a hollow shell: its thin wall bends first, docs/materials.md)."""
+    params = load_params(PROJECT_ROOT)
+    for name, cls in params.classes.items():
+        size = {k: float(np.mean(getattr(cls.size, k))) for k in ("width", "height", "length", "wall")}
+        section = CrossSection.build(cls.shape, size, cls.material.skin_thickness)
+        top = 0.02 + section.height
+        law = ForceLaw(params.sim, cls.material, section, top_z=top, board_z=0.02, wall=size["wall"])
+        depth = 0.0
+        while law.state.front <= 0.0 and depth < 0.01:
+            depth += 1e-5
+            law(0.0, top - depth, 0.0, -0.002)
+        bound = 0.006 if cls.shape == "shell" else 0.003
+        assert depth < bound, f"{name}: no crack after {depth * 1000:.1f} mm of indentation"
 
 
 def test_slicing_lowers_the_push_force(sim):

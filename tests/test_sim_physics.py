@@ -98,9 +98,32 @@ def test_soft_class_sawing_makes_little_difference(params, env):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["banana", "pepper", "cucumber", "cake", "eggplant", "zucchini",
+@pytest.mark.parametrize("name", ["banana", "pepper", "cucumber", "cake", "eggplant", "zucchini", "carrot",
                                   "cheese", "potato", "lemon"])
 def test_every_class_is_cuttable_with_its_gains(params, env, name):
     meta = _trial(params, env, name, saw=True, seed=1)
     assert meta["outcome"] == "success", meta
     assert 1.0 < meta["peak_force_z_n"] < 15.0 or name in ("cake", "banana")
+
+
+@pytest.mark.slow
+def test_a_constant_push_fails_on_a_stiff_class_and_sawing_cuts_it():
+    """The push baseline's trial 0 of eggplant (the MPC's object and seed): no constant push
+    of 12 N (below the wrist's torque limit) or 20 N (above it) gets through in 60 s, while the
+    tracking controller with sawing at the class gains cuts the same object."""
+    from pipeline.evaluation.closed_loop import TrialRunner, plan_trials
+
+    params = load_params(PROJECT_ROOT, profiles=["test"], overrides=["mpc.timeout_s=60.0"])
+    spec = plan_trials(params, ["eggplant"], 1)[0]
+    outcomes = {}
+    for force in (12.0, 20.0):
+        runner = TrialRunner(params, "push", None, push_force=force)
+        try:
+            outcomes[force] = runner.run(spec).outcome
+        finally:
+            runner.close()
+    assert outcomes[12.0] == "timeout"  # stalls: the resistance exceeds 12 N
+    assert outcomes[20.0] == "torque_limit"  # the arm saturates and the protective stop ends it
+    cls = params.classes["eggplant"]
+    meta = run_tracking_trial(params, "eggplant", cls.gains.cls, spec.size, spec.seed, saw=True, timeout_s=60.0).meta
+    assert meta["outcome"] == "success", meta

@@ -383,6 +383,38 @@ def _closed_loop_section(params: Params, run: RunFiles) -> List[str]:
     return lines + [""]
 
 
+def _push_section(params: Params, push: Optional[dict]) -> List[str]:
+    """The constant-push ladder (``metrics/mpc/push.json``): success rate per force and class,
+    the stiff classes (``report.stiff_classes``, a push should fail) and the soft ones."""
+    lines = ["## Constant push baseline (no model, no sawing)", ""]
+    if push is None:
+        return lines + [f"metrics/mpc/push.json: {NOT_RUN}", ""]
+    by_force = push.get("by_force")
+    if not isinstance(by_force, dict) or not by_force:
+        raise ReportError("metrics/mpc/push.json: no 'by_force' object")
+    stiff, soft = params.report.stiff_classes, params.report.soft_classes
+    present = {c for row in by_force.values() for c in row}
+    classes = [c for c in list(stiff) + list(soft) if c in present]
+    classes += [c for c in params.classes if c in present and c not in classes]
+    mark = lambda c: f"{c} (stiff)" if c in stiff else f"{c} (soft)" if c in soft else c  # noqa: E731
+    lines += ["f_r = (X set-point stiffness, 0, F) held with Ka = mpc.ka on the MPC's trials: success rate "
+              "(time to cut, s) per force F and class. A push should fail on the stiff classes and cut the "
+              "soft ones; the learned model's MPC has to find out that the stiff ones need sawing.", ""]
+    rows = []
+    for key in sorted(by_force, key=float):
+        row = by_force[key]
+        cells = []
+        for c in classes:
+            m = row.get(c)
+            cells.append(NOT_RUN if m is None else f"{fmt(m.get('success_rate'))} ({fmt(m.get('time_to_cut_s'))})")
+        rows.append([f"{key} N"] + cells)
+    best = push.get("best_force") or {}
+    rows.append(["best"] + [f"{fmt(best[c].get('force_n'))} N: {fmt(best[c].get('success_rate'))}" if c in best
+                            else NOT_RUN for c in classes])
+    lines += table(["F"] + [mark(c) for c in classes], rows)
+    return lines + [""]
+
+
 def _trial_sort_key(value: str) -> tuple:
     try:
         return (0, float(value), value)
@@ -435,6 +467,7 @@ def write_report(params: Params, root: Path | str = ".", out_dir: Path | str = "
     if not out_dir.is_absolute():
         out_dir = root / out_dir
     run = load_run(params, root)  # every input read and checked before anything is written
+    push = read_json(root / "metrics" / "mpc" / "push.json")
     if out_dir.exists():
         shutil.rmtree(out_dir)  # no stale figure from an earlier run
     out_dir.mkdir(parents=True)
@@ -447,6 +480,7 @@ def write_report(params: Params, root: Path | str = ".", out_dir: Path | str = "
     lines += _horizon_section(run, out_dir)
     lines += _prediction_section(run)
     lines += _closed_loop_section(params, run)
+    lines += _push_section(params, push)
     lines += _sawing_section(params, run, out_dir)
     lines += _params_section(params, run, package_versions())
     md = out_dir / "report.md"

@@ -1,0 +1,44 @@
+"""The constant-push baseline (stage ``mpc_push``) on the test profile."""
+
+import json
+
+import pytest
+
+from pipeline.config import PROJECT_ROOT, ParamsError, load_params
+from pipeline.evaluation.closed_loop import plan_trials, push_forces, run_push_stage
+
+
+def test_push_forces_add_the_top_of_the_fz_box():
+    params = load_params(PROJECT_ROOT, profiles=["test"], overrides=["mpc.push.forces=[4.0, 8.0]",
+                                                                       "mpc.sampling.fz=[0.0, 18.0]"])
+    assert push_forces(params) == [4.0, 8.0, 18.0]
+    assert push_forces(load_params(PROJECT_ROOT)) == [4.0, 8.0, 12.0, 16.0, 20.0]  # 20 = the top of the box
+
+
+def test_push_stage_writes_the_ladder(tmp_path):
+    params = load_params(PROJECT_ROOT, profiles=["test"],
+                         overrides=["mpc.push.forces=[6.0]", "mpc.sampling.fz=[0.0, 12.0]"])
+    metrics = run_push_stage(params, root=tmp_path)
+    written = json.loads((tmp_path / "metrics" / "mpc" / "push.json").read_text())
+    assert written == json.loads(json.dumps(metrics))
+    assert written["forces"] == [6.0, 12.0]
+    assert set(written["by_force"]) == {"6", "12"}
+    classes = {s.class_name for s in plan_trials(params)}
+    for row in written["by_force"].values():
+        assert set(row) == classes
+        for m in row.values():
+            assert 0.0 <= m["success_rate"] <= 1.0 and m["trials"] == params.mpc.trials_per_class
+            assert (m["time_to_cut_s"] is None) == (m["success_rate"] == 0.0)
+    # The best force of a class is one of the ladder's, with that force's success rate.
+    for c, best in written["best_force"].items():
+        assert best["success_rate"] == written["by_force"][f"{best['force_n']:g}"][c]["success_rate"]
+    assert (tmp_path / "plots" / "mpc" / "push" / "trials.json").exists()
+    # The soft cake cuts within the test profile's 3 s at 12 N.
+    assert written["by_force"]["12"]["cake"]["success_rate"] == 1.0
+
+
+def test_report_class_lists_are_validated():
+    with pytest.raises(ParamsError, match="report.stiff_classes"):
+        load_params(PROJECT_ROOT, overrides=["report.stiff_classes=[tomato]"])
+    with pytest.raises(ParamsError, match="report.soft_classes"):
+        load_params(PROJECT_ROOT, overrides=["report.soft_classes=[tomato]"])
