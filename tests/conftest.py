@@ -20,6 +20,7 @@ import pytest
 
 from pipeline.data.blocks import block_features
 from pipeline.data.normalise import Normalizer
+from pipeline.data.trial import Trial, save_trial
 
 DEFAULT_CLASSES = {"banana": "seen", "cake": "seen", "cheese": "unseen"}
 
@@ -97,3 +98,22 @@ def make_blocks_dir(
 def blocks_dir(tmp_path: Path) -> Path:
     """A small synthetic ``blocks/`` directory (see :func:`make_blocks_dir`)."""
     return make_blocks_dir(tmp_path)
+
+
+def write_recording(path: Path, ka: float | None = 0.005, n: int = 300, cls: str = "potato") -> Path:
+    """A synthetic imported recording (the format of ``python -m pipeline.recordings import``)
+    at ``path``: ``n`` steps at 200 Hz, the knife descending 2 mm/s, pressing up to 3 N and
+    sawing 10 mm; ``meta.ka`` omitted when ``ka`` is None."""
+    t = np.arange(n) * 0.005
+    p = np.zeros((n, 3))
+    p[:, 0], p[:, 1], p[:, 2] = 0.5, -0.18 + 0.01 * np.sin(2 * np.pi * 0.5 * t), 0.21 - 0.002 * t
+    f_s = np.zeros((n, 3))
+    f_s[:, 2] = np.minimum(3.0, 10.0 * t)
+    f_r = np.zeros((n, 3))
+    f_r[:, 1] = 8.0 * np.cos(2 * np.pi * 0.5 * t)
+    f_r[:, 2] = f_s[:, 2] + 0.002 / (ka or 0.005)
+    meta = {"trial_id": "synthetic_01", "class": cls, "source": "recording", "rate_hz": 200.0}
+    if ka is not None:
+        meta["ka"] = ka
+    save_trial(Trial(t=t, p=p, f_s=f_s, f_r=f_r, p_d=np.full((n, 3), np.nan), meta=meta), path)
+    return path

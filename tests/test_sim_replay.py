@@ -1,4 +1,4 @@
-"""Replay of a real recording in the simulator, on a tiny synthetic recording written here."""
+"""Replay of a real recording in the simulator, on a tiny synthetic recording the test writes (conftest.write_recording)."""
 
 import json
 
@@ -6,33 +6,17 @@ import numpy as np
 import pytest
 
 from pipeline.config import PROJECT_ROOT, load_params
-from pipeline.data.trial import Trial, save_trial
 from pipeline.sim.__main__ import main
 from pipeline.sim.replay import compare, run_replay
 
-
-def _recording(path, ka=0.005, n=300, cls="potato"):
-    """A 1.5 s recording: the knife descends 2 mm/s pressing ~3 N while sawing 10 mm."""
-    t = np.arange(n) * 0.005
-    p = np.zeros((n, 3))
-    p[:, 0], p[:, 1], p[:, 2] = 0.5, -0.18 + 0.01 * np.sin(2 * np.pi * 0.5 * t), 0.21 - 0.002 * t
-    f_s = np.zeros((n, 3))
-    f_s[:, 2] = np.minimum(3.0, 10.0 * t)
-    f_r = np.zeros((n, 3))
-    f_r[:, 1] = 8.0 * np.cos(2 * np.pi * 0.5 * t)
-    f_r[:, 2] = f_s[:, 2] + 0.002 / (ka or 0.005)
-    meta = {"trial_id": "synthetic_01", "class": cls, "source": "recording", "rate_hz": 200.0}
-    if ka is not None:
-        meta["ka"] = ka
-    save_trial(Trial(t=t, p=p, f_s=f_s, f_r=f_r, p_d=np.full((n, 3), np.nan), meta=meta), path)
-    return path
+from conftest import write_recording
 
 
 def test_replay_compares_real_and_sim(tmp_path):
     params = load_params(PROJECT_ROOT, profiles=["test"])
     from pipeline.data.trial import load_trial
 
-    trial = load_trial(_recording(tmp_path / "rec.npz"))
+    trial = load_trial(write_recording(tmp_path / "rec.npz"))
     r = run_replay(params, trial)
     assert r.class_name == "potato" and r.ka == 0.005
     assert r.size["height"] >= 0.003 + 0.005  # at least the descent + the margin
@@ -49,7 +33,7 @@ def test_replay_compares_real_and_sim(tmp_path):
 
 
 def test_replay_cli_json_and_plot(tmp_path, capsys):
-    rec = _recording(tmp_path / "rec.npz")
+    rec = write_recording(tmp_path / "rec.npz")
     png = tmp_path / "replay.png"
     rc = main(["replay", str(rec), "--object", "cheese", "--json", "--plot", str(png), "--root", str(PROJECT_ROOT),
                "--set", "sim.collect_timeout_s=6.0"])
@@ -65,9 +49,9 @@ def test_replay_bad_input_is_one_line_exit_2(tmp_path, capsys, case):
     if case == "garbage":
         path.write_text("not a trial")
     elif case == "no_ka":
-        _recording(path, ka=None)
+        write_recording(path, ka=None)
     elif case == "unknown_class":
-        _recording(path, cls="unknown")
+        write_recording(path, cls="unknown")
     rc = main(["replay", str(path), "--root", str(PROJECT_ROOT)])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2

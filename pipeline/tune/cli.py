@@ -1,4 +1,4 @@
-"""``python -m pipeline.tune {train,mpc} --model NAME``: run (or resume) an Optuna study.
+"""``python -m pipeline.tune {train,mpc} --model NAME`` / ``calibrate --object CLASS``: run (or resume) an Optuna study.
 
 All input (params, model name, search space, prerequisites, storage) is checked before
 anything is written; a problem is one line on stderr and exit code 2.  Progress is a line
@@ -39,8 +39,11 @@ class UsageError(RuntimeError):
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m pipeline.tune", description=__doc__.split("\n\n")[0])
     p.add_argument("kind", choices=KINDS, help="train: lr / weight decay / gamma vs validation MSE; "
-                   "mpc: cost weights vs closed-loop time to cut")
-    p.add_argument("--model", required=True, help="the model variant (a key of params.yaml models)")
+                   "mpc: cost weights vs closed-loop time to cut; "
+                   "calibrate: a class's material constants vs the replay error of its recordings")
+    p.add_argument("--model", help="the model variant (a key of params.yaml models; train and mpc)")
+    p.add_argument("--object", help="the class whose material is calibrated (calibrate; its recordings are "
+                   "preprocess.recordings.dir/<object>/*.npz)")
     p.add_argument("--n-trials", type=int, default=None,
                    help="finished trials the study should hold in total, over all workers and runs "
                         "(default: n_trials of the space file)")
@@ -102,7 +105,11 @@ def prepare(args: argparse.Namespace) -> Tuple[Path, Space, Params, Callable[[op
     root: Path = args.root.resolve()
     base_overrides: List[str] = list(args.overrides)
     base = load_params(root, overrides=base_overrides, profiles=args.profiles)
-    if args.model not in base.models:
+    if args.kind == "calibrate":
+        if args.object not in base.classes:
+            raise UsageError(f"--object: '{args.object}' is not a class (have {', '.join(base.classes)})")
+        args.model = args.object  # the study's target: the space's {object}, the default study name
+    elif args.model not in base.models:
         raise UsageError(f"--model: '{args.model}' is not a model variant (have {', '.join(base.models)})")
     space_file = args.space if args.space is not None else default_space_file(root, args.kind)
     if not space_file.is_absolute():

@@ -12,6 +12,10 @@ space's budget + the trial's values, as ``dotted.key=value`` overrides through
   ``models/<name>`` on the *seen* classes only; the value is the mean over closed-loop
   trials of the time to cut, a failed trial counting ``mpc.timeout_s x failure_penalty``.
   The MPC's own cost is never the objective (it is what is being tuned).
+* ``calibrate``: :func:`pipeline.sim.replay.run_replay` of every recording of the class
+  (``preprocess.recordings.dir/<object>/*.npz``, imported with ``python -m pipeline.recordings
+  import``) with the trial's material constants; the value is the mean over recordings of
+  the replay error over time, ``rmse_f_z / peak real f_z + rmse_p_z / real Z travel``.
 """
 
 from __future__ import annotations
@@ -129,8 +133,53 @@ def make_mpc_objective(space: Space, root: Path, base: Params, base_overrides: S
     return objective
 
 
-OBJECTIVES = {"train": make_train_objective, "mpc": make_mpc_objective}
+def recordings_for(root: Path, obj: str, params: Params) -> List[Path]:
+    """The imported recordings of class ``obj`` (``preprocess.recordings.dir/<obj>/*.npz``), checked."""
+    folder = Path(params.preprocess.recordings.dir)
+    folder = folder if folder.is_absolute() else Path(root) / folder
+    files = sorted((folder / obj).glob("*.npz"))
+    if not files:
+        raise PrerequisiteError(f"{folder / obj}: no recordings of '{obj}'; import them with "
+                                f"`python -m pipeline.recordings import SRC {folder}`")
+    return files
+
+
+def replay_error(out: Dict[str, Any], real_travel_mm: float) -> float:
+    """One replay's error over time: force RMSE / real peak + position RMSE / real Z travel."""
+    return (float(out["rmse_f_z_n"]) / max(float(out["real"]["peak_force_z_n"]), 1.0)
+            + float(out["rmse_p_z_mm"]) / max(real_travel_mm, 1.0))
+
+
+def make_calibrate_objective(space: Space, root: Path, base: Params, base_overrides: Sequence[str],
+                             profiles: Sequence[str]) -> Callable[[optuna.Trial], float]:
+    """Mean replay error of the class's recordings with the trial's material constants (minimise)."""
+    from pipeline.data.trial import load_trial
+    from pipeline.sim.env import CuttingEnv
+    from pipeline.sim.replay import compare, run_replay
+
+    obj = space.model
+    recordings = [(str(f), load_trial(f)) for f in recordings_for(root, obj, base)]
+
+    def objective(trial: optuna.Trial) -> float:
+        params = trial_params(trial, space, root, base, base_overrides, profiles)
+        errors, peaks, descents = [], [], []
+        with CuttingEnv(params.sim) as env:
+            for where, rec in recordings:
+                out = compare(run_replay(params, rec, obj, where=where, env=env))
+                travel = (out["real"]["mean_descent_mm_s"] * out["real"]["duration_s"])
+                errors.append(replay_error(out, travel))
+                peaks.append(out["sim"]["peak_force_z_n"] / max(out["real"]["peak_force_z_n"], 1e-9))
+                descents.append(out["sim"]["mean_descent_mm_s"] / max(out["real"]["mean_descent_mm_s"], 1e-9))
+        trial.set_user_attr("median_peak_ratio", float(sorted(peaks)[len(peaks) // 2]))
+        trial.set_user_attr("median_descent_ratio", float(sorted(descents)[len(descents) // 2]))
+        return float(sum(errors) / len(errors))
+
+    return objective
+
+
+OBJECTIVES = {"train": make_train_objective, "mpc": make_mpc_objective, "calibrate": make_calibrate_objective}
 PREREQUISITES: Dict[str, Callable[[Path, str], Path]] = {
     "train": lambda root, model: blocks_dir_for(root),
     "mpc": model_dir_for,
+    "calibrate": lambda root, obj: Path(root),  # the recordings are checked with the params, in the objective
 }

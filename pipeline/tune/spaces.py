@@ -33,8 +33,8 @@ import yaml
 from pipeline.config import Params, ParamsError, load_params, to_dict
 from pipeline.tune.export import format_value
 
-KINDS = ("train", "mpc")
-OBJECTIVE_KEYS = {"train": {}, "mpc": {"failure_penalty": 1.0}}  # key -> minimum
+KINDS = ("train", "mpc", "calibrate")
+OBJECTIVE_KEYS = {"train": {}, "mpc": {"failure_penalty": 1.0}, "calibrate": {}}  # key -> minimum
 TYPES = ("float", "int", "categorical")
 PRUNERS = ("median", "percentile", "successive_halving", "hyperband", "none")
 TOP_KEYS = {"direction", "n_trials", "sampler", "pruner", "budget", "objective", "space", "arch"}
@@ -197,7 +197,7 @@ def load_space(path: Path, kind: str, model: str, base: Params, root: Path,
     dims: List[Dimension] = []
     wheres: Dict[str, str] = {}
     for raw_key, spec in entries.items():
-        key = str(raw_key).replace("{model}", model)
+        key = str(raw_key).replace("{model}", model).replace("{object}", model)  # calibrate: the object class
         where = f"{path}: space entry '{raw_key}'"
         dim = _parse_entry(where, key, spec)
         try:
