@@ -11,9 +11,9 @@ from pipeline.config import PROJECT_ROOT, ParamsError, load_params, write_profil
 def test_default_params_are_valid():
     params = load_params(PROJECT_ROOT)
     assert set(params.classes) == {
-        "banana", "pepper", "cucumber", "cake", "eggplant", "zucchini", "cheese", "potato", "lemon"}
+        "banana", "pepper", "cucumber", "cake", "eggplant", "zucchini", "carrot", "cheese", "potato", "lemon"}
     seen = {n for n, c in params.classes.items() if c.split == "seen"}
-    assert seen == {"banana", "pepper", "cucumber", "cake", "eggplant", "zucchini"}
+    assert seen == {"banana", "pepper", "cucumber", "cake", "eggplant", "zucchini", "carrot"}
     # DESIGN §5 split sizes
     assert sum(c.trials.train for c in params.classes.values()) == 34
     assert sum(c.trials.val for c in params.classes.values()) == 15
