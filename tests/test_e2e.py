@@ -43,7 +43,7 @@ def project(tmp_path_factory):
 def test_repro_writes_every_stage_output(project):
     root, _ = project
     classes = sorted(p.name for p in (root / "data" / "trials").iterdir())
-    assert len(classes) == 9
+    assert len(classes) == 10  # every class of params.yaml (carrot included)
     for name in ("train", "val", "test"):
         assert (root / "data" / "blocks" / f"{name}.npz").exists()
     assert json.loads((root / "metrics" / "embedding.json").read_text())

@@ -42,3 +42,21 @@ def test_report_class_lists_are_validated():
         load_params(PROJECT_ROOT, overrides=["report.stiff_classes=[tomato]"])
     with pytest.raises(ParamsError, match="report.soft_classes"):
         load_params(PROJECT_ROOT, overrides=["report.soft_classes=[tomato]"])
+
+
+def test_report_push_table():
+    from pipeline.evaluation.report import NOT_RUN, _push_section
+
+    params = load_params(PROJECT_ROOT)
+    assert NOT_RUN in "\n".join(_push_section(params, None))
+    push = {"by_force": {"4": {"cake": {"success_rate": 1.0, "time_to_cut_s": 7.5, "trials": 5},
+                                "eggplant": {"success_rate": 0.0, "time_to_cut_s": None, "trials": 5}},
+                         "20": {"cake": {"success_rate": 1.0, "time_to_cut_s": 1.4, "trials": 5},
+                                "eggplant": {"success_rate": 0.2, "time_to_cut_s": 30.0, "trials": 5}}},
+            "best_force": {"cake": {"force_n": 20.0, "success_rate": 1.0, "time_to_cut_s": 1.4},
+                           "eggplant": {"force_n": 20.0, "success_rate": 0.2, "time_to_cut_s": 30.0}}}
+    text = "\n".join(_push_section(params, push))
+    assert "eggplant (stiff)" in text and "cake (soft)" in text
+    rows = [line for line in text.splitlines() if line.startswith("| 4 N") or line.startswith("| 20 N")]
+    assert len(rows) == 2 and rows[0].startswith("| 4 N") and rows[1].startswith("| 20 N")  # numeric order
+    assert "0.2 (30" in rows[1] and "20 N: 1" in text
