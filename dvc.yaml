@@ -39,10 +39,14 @@ stages:
         - pipeline/control/trajectory.py
         - pipeline/data/trial.py
         - pipeline/data/collect.py
+        - pipeline/data/exploration.py
       params:
         - classes.${key}
         - sim
         - collect
+        - mpc.sampling         # exploration trials: f_r drawn inside the MPC's box
+        - mpc.kp_x             # ... with X held by the MPC's set-point stiffness
+        - preprocess.block_size  # ... held per block of M steps
       outs:
         - data/trials/${key}
 

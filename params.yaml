@@ -34,6 +34,9 @@ collect:
   train_trials: 34
   val_trials: 15
   gain_mix: {object: 0.4, class: 0.4, general: 0.2}
+  # exploration trials (f_r on Y/Z held per block inside mpc.sampling, X held by mpc.kp_x: the MPC's
+  # regime) added per class and split, as a fraction of its tracking trials (round half up)
+  exploration: {train: 0.5, val: 0.5, test: 0.5}
   general_gains:             # "parameters that could accommodate all the classes"
     kp: [2.0, 2.0, 2.0]
     ka: [0.003, 0.003, 0.003]

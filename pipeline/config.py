@@ -160,6 +160,9 @@ class CollectConfig:
     # expected totals (DESIGN §5); the per-class counts must add up to these
     train_trials: int = _f(34, ge=0)
     val_trials: int = _f(15, ge=0)
+    # exploration trials (f_r held per block in the MPC's box) per split, as a fraction of the
+    # split's tracking trials of each class (round half up; 0 = none), pipeline/data/exploration.py
+    exploration: Dict[str, float] = _f(factory=lambda: {"train": 0.5, "val": 0.5, "test": 0.5}, ge=0)
 
 
 # --------------------------------------------------------------------------- preprocess
@@ -386,6 +389,8 @@ def _check_rules(p: Params) -> None:
         raise ParamsError("collect.gain_mix: needs exactly the keys object, class, general")
     if any(v < 0 for v in mix.values()) or abs(sum(mix.values()) - 1.0) > 1e-6:
         raise ParamsError(f"collect.gain_mix: fractions must be >= 0 and add up to 1, got {dict(mix)}")
+    if not set(p.collect.exploration) <= {"train", "val", "test"}:
+        raise ParamsError(f"collect.exploration: keys must be train, val, test; got {sorted(p.collect.exploration)}")
     if not p.models:
         raise ParamsError("models: no model variant is configured")
     for name, m in p.models.items():

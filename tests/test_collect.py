@@ -16,9 +16,9 @@ def params():
 def test_default_plan_matches_design_split_sizes():
     p = load_params(PROJECT_ROOT)
     plans = {name: plan_class_trials(p, name) for name in p.classes}
-    count = lambda split: sum(s.split == split for specs in plans.values() for s in specs)
+    count = lambda split: sum(s.split == split and s.regime == "tracking" for specs in plans.values() for s in specs)
     assert count("train") == 34 and count("val") == 15
-    test = [s for specs in plans.values() for s in specs if s.split == "test"]
+    test = [s for specs in plans.values() for s in specs if s.split == "test" and s.regime == "tracking"]
     seen_test = {s.class_name for s in test if p.classes[s.class_name].split == "seen"}
     unseen_test = {s.class_name for s in test if p.classes[s.class_name].split == "unseen"}
     assert len(seen_test) == 5 and unseen_test == {"cheese", "potato", "lemon"}
@@ -27,8 +27,22 @@ def test_default_plan_matches_design_split_sizes():
     kas = sorted({s.gains.ka[0] for s in test})
     assert kas == sorted(p.collect.test_ka)
     # all three gain sources appear in the training data
-    assert {s.gain_source for specs in plans.values() for s in specs if s.split == "train"} == {
+    assert {s.gain_source for specs in plans.values() for s in specs if s.split == "train" and s.regime == "tracking"} == {
         "object", "class", "general"}
+
+
+def test_exploration_trials_on_top_of_each_split():
+    p = load_params(PROJECT_ROOT, overrides=["collect.exploration={train: 0.5, val: 1.0, test: 0.0}"])
+    for name, cls in p.classes.items():
+        specs = plan_class_trials(p, name)
+        expl = [s for s in specs if s.regime == "exploration"]
+        for split, share in (("train", 0.5), ("val", 1.0), ("test", 0.0)):
+            n = sum(s.split == split and s.regime == "tracking" for s in specs)
+            assert sum(s.split == split for s in expl) == int(share * n + 0.5)
+        assert all(s.gains is None and s.style in ("push", "saw", "random") for s in expl)
+        assert len({s.trial_id for s in specs}) == len(specs)
+        kas = p.collect.test_ka
+        assert all(min(kas) <= s.ka <= max(kas) for s in expl)
 
 
 def test_allocate_follows_the_mix():

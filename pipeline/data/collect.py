@@ -4,7 +4,10 @@ Per class (``classes.<name>.trials``): ``train`` and ``val`` trials whose gains 
 proportions of ``collect.gain_mix``, tuned for the object (the class gains jittered per
 trial by ``gains.object_jitter``), for the class (``gains.cls``) or general
 (``collect.general_gains``); and ``test_repetitions`` x ``collect.test_ka`` test trials
-with the class gains at each Ka.  Every trial has its own seed (noise, size) derived from
+with the class gains at each Ka.  On top of these *tracking* trials, ``collect.exploration``
+adds to each split, per class, ``round(share x tracking trials of the split)`` exploration
+trials (:mod:`pipeline.data.exploration`: reference forces held per block inside the MPC's
+sampling box, the regime the MPC plans in).  Every trial has its own seed (noise, size) derived from
 ``collect.seed``, the class name and the trial's index, so one class's trials do not
 depend on any other class and two runs give identical arrays.
 """
@@ -17,12 +20,13 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import numpy as np
 from tqdm import tqdm
 
 from pipeline.config import GainSet, Params, to_dict
+from pipeline.data.exploration import STYLES, exploration_count, trial_ka
 from pipeline.data.trial import save_trial
 
 GAIN_SOURCES = ("object", "class", "general")
@@ -36,12 +40,17 @@ def stable_seed(*parts: object) -> int:
 
 @dataclass
 class TrialSpec:
+    """One trial to run: a plain record, so a list of them maps onto a process pool."""
+
     trial_id: str
     class_name: str
     split: str  # train | val | test
-    gain_source: str  # object | class | general
-    gains: GainSet
+    gain_source: str  # object | class | general (tracking) | exploration
+    gains: Optional[GainSet]  # tracking gains; None for exploration trials
     seed: int
+    regime: str = "tracking"  # tracking | exploration
+    style: str = ""  # exploration: push | saw | random
+    ka: float = 0.0  # exploration: the admittance gain (all axes)
 
 
 def allocate(n: int, fractions: Dict[str, float]) -> List[str]:
@@ -103,12 +112,27 @@ def plan_class_trials(params: Params, class_name: str) -> List[TrialSpec]:
             seed = stable_seed(base, class_name, "test", rep, j)
             gains = dataclasses.replace(cls.gains.cls, ka=[float(ka)] * 3)
             specs.append(TrialSpec(f"test_r{rep}_ka{j}", class_name, "test", "class", gains, seed))
+    return specs + plan_exploration_trials(params, class_name, specs)
+
+
+def plan_exploration_trials(params: Params, class_name: str, tracking: List[TrialSpec]) -> List[TrialSpec]:
+    """The exploration trials of one class: per split ``collect.exploration[split]`` x its
+    tracking trials (halves up), styles cycled, Ka by :func:`pipeline.data.exploration.trial_ka`."""
+    specs: List[TrialSpec] = []
+    for split in ("train", "val", "test"):
+        n_tracking = sum(s.split == split for s in tracking)
+        for i in range(exploration_count(n_tracking, params.collect.exploration.get(split, 0.0))):
+            seed = stable_seed(params.collect.seed, class_name, "exploration", split, i)
+            ka = trial_ka(params, split, i, np.random.default_rng(seed))
+            specs.append(TrialSpec(f"{split}_x{i:03d}", class_name, split, "exploration", None, seed,
+                                   regime="exploration", style=STYLES[i % len(STYLES)], ka=ka))
     return specs
 
 
 def collect_class(params: Params, class_name: str, out_dir: Path | str, progress: bool = True) -> List[Path]:
     """Run and write every trial of ``class_name`` into ``out_dir`` (one ``.npz`` each,
     written atomically) plus ``index.json`` (one line of metadata per trial)."""
+    from pipeline.data.exploration import run_exploration_trial
     from pipeline.sim.env import CuttingEnv  # pybullet only where trials are run
     from pipeline.sim.tracking import run_tracking_trial, sample_size
 
@@ -123,19 +147,22 @@ def collect_class(params: Params, class_name: str, out_dir: Path | str, progress
         bar = tqdm(specs, desc=f"collect {class_name}", unit="trial", disable=not progress)
         for spec in bar:
             size = sample_size(cls, np.random.default_rng(spec.seed + 1))
-            trial = run_tracking_trial(
-                params, class_name, spec.gains, size, spec.seed,
-                saw=spec.gains.saw_frequency > 0, env=env,
-            )
+            if spec.regime == "exploration":
+                trial = run_exploration_trial(params, class_name, spec.ka, spec.style, size, spec.seed, env=env)
+            else:
+                trial = run_tracking_trial(
+                    params, class_name, spec.gains, size, spec.seed,
+                    saw=spec.gains.saw_frequency > 0, env=env,
+                )
+                trial.meta.update(gains=to_dict(spec.gains), regime="tracking")
             trial.meta.update(
                 trial_id=spec.trial_id, split=spec.split, role=cls.split,
-                gain_source=spec.gain_source, gains=to_dict(spec.gains), seed=spec.seed,
-                size=size, source="sim",
+                gain_source=spec.gain_source, seed=spec.seed, size=size, source="sim",
             )
             trial.meta["class"] = class_name
             paths.append(save_trial(trial, out_dir / f"{spec.trial_id}.npz"))
             index.append({k: trial.meta.get(k) for k in (
-                "trial_id", "split", "gain_source", "outcome", "time_to_board_s", "seed")})
+                "trial_id", "split", "regime", "gain_source", "outcome", "time_to_board_s", "seed")})
             bar.set_postfix(outcome=trial.meta.get("outcome"))
     finally:
         env.close()
