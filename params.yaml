@@ -189,6 +189,8 @@ train:
   batch_size: 64             # ~2 s per paper-size epoch; larger batches learn less at lr 1e-4 (docs/models.md)
   num_threads: 1
   max_train_samples: 0
+  pairing: paper             # v_b of block b: paper = its own f_r (the paper's); next = f_r of the predicted block (leaks tracking feedback)
+  early_stopping: true       # keep the weights of the best val_loss_h epoch at the final horizon
 
 evaluate:
   max_horizon: 15            # MSE vs horizon on validation, 1..15 blocks (0.75 s), per block

@@ -229,6 +229,11 @@ class TrainConfig:
     batch_size: int = _f(64, ge=1)
     num_threads: int = _f(1, ge=1)
     max_train_samples: int = _f(0, ge=0)  # 0 = all; profiles shrink it
+    # which f_r goes with block k to predict block k+1 (pipeline/models/base.py): paper = f_r_k
+    # (the paper's v_b); next = f_r_{k+1} (leaks the tracking controller's feedback)
+    pairing: str = _f("paper", choices=("paper", "next"))
+    # keep the weights of the epoch with the lowest val_loss_h among those at the final horizon
+    early_stopping: bool = True
 
 
 # --------------------------------------------------------------------------- evaluate

@@ -16,8 +16,8 @@ class SpyModel(BlockDynamics):
 
     arch = "spy"
 
-    def __init__(self) -> None:
-        super().__init__(M)
+    def __init__(self, pairing: str = "next") -> None:
+        super().__init__(M, pairing)
         self.calls: List[torch.Tensor] = []
 
     def forward(self, x: torch.Tensor, state: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -54,9 +54,10 @@ def test_shapes_and_broadcast(arch):
 
 
 @pytest.mark.parametrize("arch", ["lstm", "rnn"])
-def test_causal_and_inference_mode(arch):
+@pytest.mark.parametrize("pairing, lag", [("paper", 1), ("next", 0)])
+def test_causal_and_inference_mode(arch, pairing, lag):
     torch.manual_seed(1)
-    model = build_model(arch, M)
+    model = build_model(arch, M, pairing=pairing)
     history, future = _inputs(B=3, H=5)
     out = rollout(model, history, future)
     # a prefix of the horizon is the shorter rollout; changing a later f_r changes only later blocks
@@ -64,13 +65,33 @@ def test_causal_and_inference_mode(arch):
     changed = future.clone()
     changed[:, 3] += 5.0
     out2 = rollout(model, history, changed)
-    torch.testing.assert_close(out[:, :3], out2[:, :3])
-    assert not torch.allclose(out[:, 3:], out2[:, 3:])
+    torch.testing.assert_close(out[:, :3 + lag], out2[:, :3 + lag])
+    assert not torch.allclose(out[:, 3 + lag:], out2[:, 3 + lag:])
     with torch.inference_mode():
         torch.testing.assert_close(rollout(model, history, future), out.detach())
 
 
-def test_input_pairing_feedback_and_held_force():
+def test_paper_pairing_feedback_and_held_force():
+    model = SpyModel("paper")
+    history, future = _inputs(B=2, L=3, H=3)
+    out = rollout(model, history, future)
+    x = torch.cat([c.reshape(2, -1, M, 9) for c in model.calls], dim=1)  # B x (L + H - 1) x M x 9
+    assert x.shape[1] == 3 + 3 - 1
+    # history blocks as they are: [Δp_k, f_s_k, f_r_k]; the last one predicts the first block
+    torch.testing.assert_close(x[:, :3], history)
+    torch.testing.assert_close(out[:, 0], history[:, -1, :, 6:] + 1.0)
+    # predicted block h: own prediction, held f_s, the f_r of the block before it
+    for h in range(1, 3):
+        torch.testing.assert_close(x[:, 2 + h, :, :3], out[:, h - 1])
+        torch.testing.assert_close(x[:, 2 + h, :, 3:6], history[:, -1, :, 3:6])
+        torch.testing.assert_close(x[:, 2 + h, :, 6:], future[:, h - 1])
+    # B = 1: the whole history (and first prediction) runs once at batch 1
+    model = SpyModel("paper")
+    rollout(model, history[:1], future[:1].expand(5, -1, -1, -1))
+    assert [tuple(c.shape[:2]) for c in model.calls] == [(1, 3), (5, 1), (5, 1)]
+
+
+def test_next_pairing_feedback_and_held_force():
     model = SpyModel()
     history, future = _inputs(B=2, L=3, H=3)
     out = rollout(model, history, future)

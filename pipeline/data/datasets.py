@@ -18,6 +18,9 @@ from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, Sequent
 from pipeline.data.blocks import N_FEATURES
 
 REQUIRED_KEYS = ("blocks", "trial_start", "trial_class")
+# per-trial arrays of newer files; absent ones get their defaults (tracking, unknown Ka)
+OPTIONAL_KEYS = ("trial_regime", "trial_ka", "trial_role")
+REGIMES = ("tracking", "exploration")
 
 Window = Tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
@@ -26,12 +29,15 @@ class BlocksFormatError(ValueError):
     """A blocks file is missing or malformed; the message names the file."""
 
 
-def load_blocks_file(path: Path | str, keys: Sequence[str] = REQUIRED_KEYS) -> Dict[str, np.ndarray]:
+def load_blocks_file(path: Path | str, keys: Sequence[str] = REQUIRED_KEYS,
+                     optional: Sequence[str] = ()) -> Dict[str, np.ndarray]:
     """Read and check a ``data/blocks/<split>.npz`` written by ``preprocess``.
 
     The one check of the split format (existence, readability, the ``keys`` arrays,
     ``blocks (NB, M, 9)``, ``trial_start`` offsets consistent with the trials); raises
     :class:`BlocksFormatError` naming the file.  ``trial_start`` is returned as int64.
+    ``optional`` arrays are read when present; ``trial_regime`` defaults to ``tracking`` and
+    ``trial_ka`` to NaN (files written before the exploration regime).
     """
     path = Path(path)
     if not path.exists():
@@ -43,6 +49,7 @@ def load_blocks_file(path: Path | str, keys: Sequence[str] = REQUIRED_KEYS) -> D
             if missing:
                 raise BlocksFormatError(f"{path}: missing {', '.join(missing)}")
             arrays = {k: np.array(z[k]) for k in keys}
+            arrays.update({k: np.array(z[k]) for k in optional if k in z.files and k not in arrays})
     except BlocksFormatError:
         raise
     except Exception as exc:  # zip / npz errors
@@ -57,6 +64,18 @@ def load_blocks_file(path: Path | str, keys: Sequence[str] = REQUIRED_KEYS) -> D
             f"{path}: trial_start must be non-decreasing offsets 0..{len(blocks)} with one more "
             f"entry than trial_class ({len(trial_class)})"
         )
+    n = len(trial_class)
+    if "trial_regime" in optional:
+        regime = arrays.setdefault("trial_regime", np.array(["tracking"] * n)).astype(str)
+        bad = sorted(set(regime.tolist()) - set(REGIMES))
+        if regime.shape != (n,) or bad:
+            raise BlocksFormatError(f"{path}: trial_regime must be ({n},) of {REGIMES}, got {regime.shape} {bad}")
+        arrays["trial_regime"] = regime
+    if "trial_ka" in optional:
+        ka = arrays.setdefault("trial_ka", np.full((n, 3), np.nan)).astype(np.float64)
+        if ka.shape != (n, 3):
+            raise BlocksFormatError(f"{path}: trial_ka must be ({n}, 3), got {ka.shape}")
+        arrays["trial_ka"] = ka
     return arrays
 
 
@@ -87,6 +106,11 @@ class BlockWindows(Dataset):
             (deterministic; 0 = all).
         classes: the class names whose index is returned (default: the sorted classes
             of this file); pass the training classes to get comparable indices.
+        regimes: keep only the windows of trials of these regimes (``tracking``,
+            ``exploration``; default all).
+
+    Per window: ``regime`` (NW,) str, ``ka`` (NW x 3) the trial's Ka (NaN if unknown),
+    ``trial`` (NW,) the trial index in the file.
     """
 
     def __init__(
@@ -96,14 +120,17 @@ class BlockWindows(Dataset):
         horizon: int,
         max_samples: int = 0,
         classes: Optional[Sequence[str]] = None,
+        regimes: Optional[Sequence[str]] = None,
     ) -> None:
         path = Path(npz_path)
         if history < 1 or horizon < 1:
             raise ValueError(f"BlockWindows: history and horizon must be >= 1, got {history}, {horizon}")
         if max_samples < 0:
             raise ValueError(f"BlockWindows: max_samples must be >= 0, got {max_samples}")
-        arrays = load_blocks_file(path)
+        arrays = load_blocks_file(path, optional=("trial_regime", "trial_ka"))
         blocks, trial_start, trial_class = arrays["blocks"], arrays["trial_start"], arrays["trial_class"]
+        if regimes is not None and not set(regimes) <= set(REGIMES):
+            raise ValueError(f"BlockWindows: regimes must be among {REGIMES}, got {list(regimes)}")
         self.path = path
         self.history, self.horizon = history, horizon
         self.block_size = blocks.shape[1]
@@ -113,6 +140,9 @@ class BlockWindows(Dataset):
         if unknown:
             raise BlocksFormatError(f"{path}: classes {unknown} not in the given class list {self.classes}")
         starts, trial = window_starts(trial_start, history + horizon)
+        if regimes is not None:
+            keep_regime = np.isin(arrays["trial_regime"][trial], list(regimes))
+            starts, trial = starts[keep_regime], trial[keep_regime]
         if max_samples and len(starts) > max_samples:
             keep = np.linspace(0, len(starts) - 1, max_samples).round().astype(np.int64)
             starts, trial = starts[keep], trial[keep]
@@ -121,6 +151,8 @@ class BlockWindows(Dataset):
         self.starts = torch.from_numpy(starts)
         self.trial = torch.from_numpy(trial)
         self.class_index = torch.from_numpy(trial_index[trial] if len(trial) else trial)
+        self.regime = arrays["trial_regime"][trial]  # (NW,) str
+        self.ka = torch.from_numpy(arrays["trial_ka"][trial].reshape(len(trial), 3))  # NW x 3 float64
         self._offsets = torch.arange(history + horizon)
 
     def __len__(self) -> int:

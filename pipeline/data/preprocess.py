@@ -5,7 +5,10 @@ cuts each into non-overlapping blocks of M steps with :func:`block_features`, fi
 :class:`Normalizer` on the training split only and writes ``out_dir``:
 
 - ``{train,val,test}.npz``: ``blocks (NB, M, 9)`` float32 normalised, trial by trial;
-  ``trial_start (NT+1,)`` int64 offsets; ``trial_id``, ``trial_class``, ``trial_role`` (NT,);
+  ``trial_start (NT+1,)`` int64 offsets; ``trial_id``, ``trial_class``, ``trial_role``,
+  ``trial_regime`` (``tracking`` | ``exploration``, NT,) and ``trial_ka`` (NT, 3) float64, the
+  trial's admittance gain per axis (meta ``gains.ka`` of simulated trials, ``ka`` of
+  recordings; NaN if unknown);
 - ``stats.json`` (the Normalizer), ``meta.json`` (block size, counts, classes, skipped trials).
 
 Trials:
@@ -45,6 +48,7 @@ log = logging.getLogger(__name__)
 
 SPLITS = ("train", "val", "test")
 ROLES = ("seen", "unseen")
+REGIMES = ("tracking", "exploration")
 SIM_TRIALS_DIR = "data/trials"
 
 
@@ -62,6 +66,8 @@ class TrialBlocks:
     split: str
     blocks: np.ndarray
     path: str
+    regime: str = "tracking"
+    ka: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # (3,)
 
 
 @dataclass
@@ -73,6 +79,15 @@ class SplitData:
     trial_id: np.ndarray  # (NT,) str
     trial_class: np.ndarray  # (NT,) str
     trial_role: np.ndarray  # (NT,) str
+    trial_regime: Optional[np.ndarray] = None  # (NT,) str: tracking | exploration (default tracking)
+    trial_ka: Optional[np.ndarray] = None  # (NT, 3) float64, NaN if unknown (the default)
+
+    def __post_init__(self) -> None:
+        n = len(self.trial_id)
+        if self.trial_regime is None:
+            self.trial_regime = np.array(["tracking"] * n, dtype=str)
+        if self.trial_ka is None:
+            self.trial_ka = np.full((n, 3), np.nan)
 
     @property
     def n_trials(self) -> int:
@@ -163,6 +178,19 @@ def _sim_split(trial: Trial, path: Path) -> tuple:
     return role, split
 
 
+def trial_regime_ka(trial: Trial, path: Path) -> tuple[str, np.ndarray]:
+    """The trial's regime (meta ``regime``, default tracking: recordings and older trials are
+    tracking-controller data) and its Ka per axis ``(3,)`` (``gains.ka`` or ``ka``; NaN if absent)."""
+    regime = str(trial.meta.get("regime", "tracking"))
+    if regime not in REGIMES:
+        raise PreprocessError(f"{path}: meta 'regime' is {regime!r}, expected one of {REGIMES}")
+    ka = (trial.meta.get("gains") or {}).get("ka", trial.meta.get("ka"))
+    if ka is None:
+        return regime, np.full(3, np.nan)
+    ka = np.broadcast_to(np.asarray(ka, dtype=np.float64), (3,)).copy()
+    return regime, ka
+
+
 def load_trial_blocks(params: Params, trials_dir: Path | str,
                       paths: Optional[Sequence[Path]] = None) -> tuple[List[TrialBlocks], List[Dict[str, str]]]:
     """Load, check and block every trial; returns (kept trials, skipped trials with reasons).
@@ -207,7 +235,8 @@ def load_trial_blocks(params: Params, trials_dir: Path | str,
             log.warning("preprocess: skipping %s: %s", path, reason)
             skipped.append({"trial_id": trial.trial_id, "class": trial.object_class, "reason": reason})
             continue
-        kept.append(TrialBlocks(trial.trial_id, trial.object_class, role, split, blocks, str(path)))
+        regime, ka = trial_regime_ka(trial, path)
+        kept.append(TrialBlocks(trial.trial_id, trial.object_class, role, split, blocks, str(path), regime, ka))
     if not any(t.split == "train" for t in kept):
         raise PreprocessError(f"{trials_dir}: no usable training trial; cannot fit the normalisation")
     return kept, skipped
@@ -230,12 +259,16 @@ def build_split(trials: Sequence[TrialBlocks], normalizer: Normalizer, block_siz
         trial_id=np.array([t.trial_id for t in trials], dtype=str),
         trial_class=np.array([t.object_class for t in trials], dtype=str),
         trial_role=np.array([t.role for t in trials], dtype=str),
+        trial_regime=np.array([t.regime for t in trials], dtype=str),
+        trial_ka=np.array([t.ka for t in trials], dtype=np.float64).reshape(len(trials), 3),
     )
 
 
+SPLIT_ARRAYS = ("blocks", "trial_start", "trial_id", "trial_class", "trial_role", "trial_regime", "trial_ka")
+
+
 def save_split(data: SplitData, path: Path) -> None:
-    np.savez(path, blocks=data.blocks, trial_start=data.trial_start, trial_id=data.trial_id,
-             trial_class=data.trial_class, trial_role=data.trial_role)
+    np.savez(path, **{k: getattr(data, k) for k in SPLIT_ARRAYS})
 
 
 def load_split(path: Path | str) -> SplitData:
@@ -244,18 +277,20 @@ def load_split(path: Path | str) -> SplitData:
     if not path.exists():
         raise PreprocessError(f"{path}: block file not found (run the preprocess stage)")
     with np.load(path, allow_pickle=False) as z:
-        return SplitData(**{k: np.array(z[k]) for k in
-                            ("blocks", "trial_start", "trial_id", "trial_class", "trial_role")})
+        # files of an older preprocess lack regime and Ka: the defaults (tracking, unknown)
+        return SplitData(**{k: np.array(z[k]) for k in SPLIT_ARRAYS if k in z.files})
 
 
 def _counts(trials: Sequence[TrialBlocks]) -> Dict:
     per_class: Dict[str, Dict[str, int]] = {}
+    per_regime: Dict[str, Dict[str, int]] = {}
     for t in trials:
-        c = per_class.setdefault(t.object_class, {"trials": 0, "blocks": 0})
-        c["trials"] += 1
-        c["blocks"] += int(t.blocks.shape[0])
+        for group in (per_class.setdefault(t.object_class, {"trials": 0, "blocks": 0}),
+                      per_regime.setdefault(t.regime, {"trials": 0, "blocks": 0})):
+            group["trials"] += 1
+            group["blocks"] += int(t.blocks.shape[0])
     return {"trials": len(trials), "blocks": int(sum(t.blocks.shape[0] for t in trials)),
-            "classes": dict(sorted(per_class.items()))}
+            "classes": dict(sorted(per_class.items())), "regimes": dict(sorted(per_regime.items()))}
 
 
 def _replace_dir(tmp: Path, out_dir: Path) -> None:

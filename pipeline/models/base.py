@@ -1,10 +1,20 @@
 """The common interface of the learned block dynamics.
 
 A model maps a sequence of block inputs ``x: B x T x 9M`` -- per block ``k`` the M steps
-of ``[Δp_k, f_s_k, f_r_{k+1}]`` flattened step-major (``M x 9`` -> ``9M``) -- to the
+of ``[Δp_k, f_s_k, v_k]`` flattened step-major (``M x 9`` -> ``9M``) -- to the
 normalised displacements of the next blocks ``B x T x 3M`` (``M x 3`` flattened), carrying
 a recurrent state between calls so that :func:`pipeline.models.rollout.rollout` can feed
 its own predictions back one block at a time.
+
+``pairing`` (a constructor argument, saved with the sizes) says which reference force
+``v_k`` goes with block ``k`` to predict block ``k+1`` (:mod:`pipeline.models.rollout`):
+
+- ``paper`` (default, the paper's ``p̂_{b+1} = f(X_b, v_b)``): ``v_k = f_r_k``, the reference
+  force of block ``k`` itself;
+- ``next``: ``v_k = f_r_{k+1}``, the reference force applied over the predicted block.  In
+  tracking data ``f_r_{k+1}`` is the controller's feedback of the positions of block
+  ``k+1``: a model can read the target from it.  Only meaningful on exogenous forces
+  (exploration trials, the MPC).
 """
 
 from __future__ import annotations
@@ -18,6 +28,7 @@ from pipeline.data.blocks import N_FEATURES
 
 # Recurrent state: a tensor (nn.RNN) or a tuple of tensors (nn.LSTM), batch on dim 1.
 State = Any
+PAIRINGS = ("paper", "next")
 
 
 class BlockDynamics(nn.Module):
@@ -30,11 +41,14 @@ class BlockDynamics(nn.Module):
 
     arch: str = ""
 
-    def __init__(self, block_size: int) -> None:
+    def __init__(self, block_size: int, pairing: str = "paper") -> None:
         super().__init__()
         if block_size < 1:
             raise ValueError(f"block_size: must be >= 1, got {block_size}")
+        if pairing not in PAIRINGS:
+            raise ValueError(f"pairing: '{pairing}' is not one of {', '.join(PAIRINGS)}")
         self.block_size = block_size
+        self.pairing = pairing
         self.in_features = N_FEATURES * block_size  # 9M
         self.out_features = 3 * block_size  # 3M
 

@@ -3,7 +3,7 @@ hidden size 9, a linear layer to 3M (the next block's M x 3 displacements)."""
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import torch
 from torch import nn
@@ -16,8 +16,9 @@ class LSTMDynamics(BlockDynamics):
 
     arch = "lstm"
 
-    def __init__(self, block_size: int = 10, hidden_size: int = 9, num_layers: int = 2) -> None:
-        super().__init__(block_size)
+    def __init__(self, block_size: int = 10, hidden_size: int = 9, num_layers: int = 2,
+                 pairing: str = "paper") -> None:
+        super().__init__(block_size, pairing)
         if hidden_size < 1 or num_layers < 1:
             raise ValueError(f"hidden_size and num_layers must be >= 1, got {hidden_size}, {num_layers}")
         self.hidden_size = hidden_size
@@ -55,8 +56,8 @@ class LSTMDynamics(BlockDynamics):
             inp = h
         return inp, (torch.stack(hs), torch.stack(cs))
 
-    def sizes(self) -> Dict[str, int]:
-        return {"hidden_size": self.hidden_size, "num_layers": self.num_layers}
+    def sizes(self) -> Dict[str, Any]:
+        return {"hidden_size": self.hidden_size, "num_layers": self.num_layers, "pairing": self.pairing}
 
     def param_groups(self) -> Dict[str, List[nn.Parameter]]:
         return {

@@ -1,10 +1,17 @@
 """The one multi-step prediction of the learned dynamics, used by training, evaluation
 and the MPC.
 
-Pairing: the model's input for predicting block ``k+1`` is ``[Δp_k, f_s_k, f_r_{k+1}]``.
-The history blocks ``0..L-1`` are run first (block ``i`` with the reference force of block
-``i+1``; the last history block with ``future_f_r[:, 0]``), then the model's own
-prediction ``Δp̂`` is fed back for ``H`` blocks.
+Pairing (``model.pairing``, :mod:`pipeline.models.base`): the model's input for predicting
+block ``k+1`` is ``[Δp_k, f_s_k, v_k]``.
+
+- ``paper`` (default): ``v_k = f_r_k``.  The L history blocks are run as they are (the last
+  one predicts the first future block, which therefore does not depend on ``future_f_r``);
+  predicted block ``h >= 1`` gets ``v = future_f_r[:, h-1]``; ``future_f_r[:, H-1]`` is not used.
+- ``next``: ``v_k = f_r_{k+1}``.  History block ``i`` goes with the reference force of block
+  ``i+1``, the last history block with ``future_f_r[:, 0]``, predicted block ``h`` with
+  ``future_f_r[:, h]``.
+
+Then the model's own prediction ``Δp̂`` is fed back for ``H`` blocks.
 
 Unknown future force: at decision time the sensed force of the predicted blocks is not
 known, so the future ``f_s`` is **held at the last measured block's values** (the last
@@ -56,29 +63,39 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
 
     last = history[:, -1]  # B x M x 9
     dp, f_s = last[..., _DP], last[..., _FS]  # B x M x 3 each: the held f_s
-    first = torch.cat([dp.expand(K, M, 3), f_s.expand(K, M, 3), future_f_r[:, 0]], dim=-1)  # K x M x 9
-
-    # History inputs: block i's [Δp, f_s] with block i+1's f_r, i = 0..L-2.
-    state = None
-    if L > 1:
-        past = torch.cat([history[:, :-1, :, :6], history[:, 1:, :, _FR]], dim=-1)  # B x (L-1) x M x 9
-        if B == K:
-            # Same batch: run the history and the first prediction in one call.
-            x = torch.cat([past, first.unsqueeze(1)], dim=1).reshape(K, L, 9 * M)
-            y, state = model(x, None)
-            y = y[:, -1:]
-        else:
-            _, state = model(past.reshape(B, L - 1, 9 * M), None)
-            state = model.expand_state(state, K)
-            y, state = model(first.reshape(K, 1, 9 * M), state)
-    else:
-        y, state = model(first.reshape(K, 1, 9 * M), None)
-
     f_s_k = f_s.expand(K, M, 3)
+    paper = getattr(model, "pairing", "paper") == "paper"
+    if paper:
+        # v_k = f_r_k: the whole history, including the first prediction, is candidate-free
+        y, state = model(history.reshape(B, L, 9 * M), None)
+        y = y[:, -1:]
+        if B != K:
+            state = model.expand_state(state, K)
+            y = y.expand(K, 1, 3 * M)
+        f_r_of = lambda h: future_f_r[:, h - 1]  # noqa: E731  predicted block h's v
+    else:
+        first = torch.cat([dp.expand(K, M, 3), f_s_k, future_f_r[:, 0]], dim=-1)  # K x M x 9
+        # History inputs: block i's [Δp, f_s] with block i+1's f_r, i = 0..L-2.
+        state = None
+        if L > 1:
+            past = torch.cat([history[:, :-1, :, :6], history[:, 1:, :, _FR]], dim=-1)  # B x (L-1) x M x 9
+            if B == K:
+                # Same batch: run the history and the first prediction in one call.
+                x = torch.cat([past, first.unsqueeze(1)], dim=1).reshape(K, L, 9 * M)
+                y, state = model(x, None)
+                y = y[:, -1:]
+            else:
+                _, state = model(past.reshape(B, L - 1, 9 * M), None)
+                state = model.expand_state(state, K)
+                y, state = model(first.reshape(K, 1, 9 * M), state)
+        else:
+            y, state = model(first.reshape(K, 1, 9 * M), None)
+        f_r_of = lambda h: future_f_r[:, h]  # noqa: E731
+
     preds = [y]  # each K x 1 x 3M
     for h in range(1, H):
         dp_hat = y.reshape(K, M, 3)
-        x = torch.cat([dp_hat, f_s_k, future_f_r[:, h]], dim=-1).reshape(K, 1, 9 * M)
+        x = torch.cat([dp_hat, f_s_k, f_r_of(h)], dim=-1).reshape(K, 1, 9 * M)
         y, state = model(x, state)
         preds.append(y)
     return torch.cat(preds, dim=1).reshape(K, H, M, 3)

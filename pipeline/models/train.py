@@ -33,6 +33,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 
 from pipeline.config import Params, to_dict
 from pipeline.data.datasets import BlockWindows, window_loader
+from pipeline.models.early_stopping import early_stopping_callbacks
 from pipeline.models.curriculum import Curriculum, phases_for
 from pipeline.models.io import save_model
 from pipeline.models.module import DynamicsModule
@@ -187,10 +188,10 @@ def train_variant(
     start = time.perf_counter()
     with quiet_lightning():
         pl.seed_everything(seed, workers=True, verbose=False)
-        model = build_model(cfg.arch, train_set.block_size)
+        model = build_model(cfg.arch, train_set.block_size, pairing=tc.pairing)
         module = DynamicsModule(model, curriculum.phases[0].lr, curriculum.phases[0].weight_decay, H)
         recorder = CurveRecorder(f"{name} seed {seed}", progress=progress)
-        trainer = make_trainer(curriculum, [recorder, *callbacks], ckpt_dir)
+        trainer = make_trainer(curriculum, [recorder, *callbacks, *early_stopping_callbacks(params, curriculum)], ckpt_dir)
         trainer.fit(
             module,
             train_dataloaders=window_loader(train_set, tc.batch_size, shuffle_seed=seed),
