@@ -10,6 +10,7 @@ plots:
         plots/evaluate/lstm_c.csv: mse_mm2
         plots/evaluate/lstm_lr_c.csv: mse_mm2
         plots/evaluate/const_velocity.csv: mse_mm2
+        plots/evaluate/damping_law.csv: mse_mm2
       title: Validation MSE of the relative displacements vs horizon (per block)
       x_label: horizon (blocks of 50 ms)
       y_label: MSE (mm^2)
@@ -91,6 +92,26 @@ stages:
             x: epoch
             y: val_loss
 
+  ranking:                   # decision states + simulator costs of the MPC's candidates (shared by evaluate)
+    cmd: python stages/ranking.py
+    deps:
+      - stages/ranking.py
+      - pipeline/evaluation/ranking.py
+      - pipeline/control
+      - pipeline/sim
+      - pipeline/config.py
+      - pipeline/data/trial.py
+      - data/trials
+    params:
+      - evaluate.ranking
+      - mpc
+      - sim
+      - classes
+      - preprocess.block_size
+      - preprocess.history_blocks
+    outs:
+      - data/ranking
+
   evaluate:
     foreach: ${models}
     do:
@@ -98,13 +119,18 @@ stages:
       deps:
         - stages/evaluate.py
         - pipeline/evaluation/horizon.py
+        - pipeline/evaluation/ranking.py
+        - pipeline/control/cost.py
+        - pipeline/control/mpc.py
         - pipeline/models
         - pipeline/data/datasets.py
         - pipeline/data/normalise.py
         - data/blocks
+        - data/ranking
         - models/${key}
       params:
         - evaluate
+        - mpc.cost
         - preprocess.history_blocks
         - preprocess.block_size
         - sim.control_hz
@@ -122,11 +148,16 @@ stages:
     deps:
       - stages/evaluate.py
       - pipeline/evaluation/horizon.py
+      - pipeline/evaluation/ranking.py
+      - pipeline/control/cost.py
+      - pipeline/control/mpc.py
       - pipeline/data/datasets.py
       - pipeline/data/normalise.py
       - data/blocks
+      - data/ranking
     params:
       - evaluate
+      - mpc.cost
       - preprocess.history_blocks
       - preprocess.block_size
       - sim.control_hz
@@ -134,6 +165,32 @@ stages:
       - metrics/evaluate/const_velocity.json
     plots:
       - plots/evaluate/const_velocity.csv:
+          x: horizon
+          y: mse_mm2
+
+  evaluate_damping_law:      # the physics prior: u = Ka (f_s - f_r) with the trial's Ka, f_s held
+    cmd: python stages/evaluate.py --baseline damping_law
+    deps:
+      - stages/evaluate.py
+      - pipeline/evaluation/horizon.py
+      - pipeline/evaluation/ranking.py
+      - pipeline/models/damping_law.py
+      - pipeline/control/cost.py
+      - pipeline/control/mpc.py
+      - pipeline/data/datasets.py
+      - pipeline/data/normalise.py
+      - data/blocks
+      - data/ranking
+    params:
+      - evaluate
+      - mpc.cost
+      - preprocess.history_blocks
+      - preprocess.block_size
+      - sim.control_hz
+    metrics:
+      - metrics/evaluate/damping_law.json
+    plots:
+      - plots/evaluate/damping_law.csv:
           x: horizon
           y: mse_mm2
 

@@ -196,6 +196,9 @@ evaluate:
   max_horizon: 15            # MSE vs horizon on validation, 1..15 blocks (0.75 s), per block
   test_horizon: 5            # test MSE over H = 5 blocks, seen / unseen / total
   batch_size: 256            # windows per inference batch
+  ranking:                   # does the model rank the MPC's candidates as the simulator does? (Spearman)
+    states: 12               # decision states per role, from the test exploration trials (~3 s of simulation each)
+    seed: 0                  # draws the states and their candidates
 
 mpc:
   planner: shooting          # shooting (the paper's) | cem | mppi

@@ -6,6 +6,7 @@ collect:
   train_trials: 6
   val_trials: 3
   test_ka: [0.003]
+  exploration: {train: 1.0, val: 1.0, test: 1.0}
 classes:
   banana: {trials: {train: 1, val: 1, test_repetitions: 1}}
   pepper: {trials: {train: 1, val: 0, test_repetitions: 0}}
@@ -32,6 +33,7 @@ train:
 evaluate:
   max_horizon: 4
   test_horizon: 2
+  ranking: {states: 2}
 mpc:
   horizon: 2
   trials_per_class: 1

@@ -238,10 +238,20 @@ class TrainConfig:
 
 # --------------------------------------------------------------------------- evaluate
 @dataclass
+class RankingConfig:
+    """The ranking metric (pipeline/evaluation/ranking.py): decision states of the test
+    exploration trials where model and simulator price the same candidates."""
+
+    states: int = _f(12, ge=1)  # decision states per role (seen / unseen)
+    seed: int = _f(0, ge=0)  # draws the states and their candidates
+
+
+@dataclass
 class EvaluateConfig:
     max_horizon: int = _f(15, ge=1)  # blocks of the MSE-vs-horizon curve (validation split)
     test_horizon: int = _f(5, ge=1)  # H of the test-split MSE (seen / unseen / total)
     batch_size: int = _f(256, ge=1)  # windows per inference batch
+    ranking: RankingConfig = field(default_factory=RankingConfig)
 
 
 # --------------------------------------------------------------------------- report

@@ -1,12 +1,15 @@
-"""Prediction error of one model variant (or the constant-velocity baseline).
+"""Prediction error and candidate ranking of one model variant (or a baseline).
 
     python stages/evaluate.py NAME                      # every seed of models/NAME
     python stages/evaluate.py --baseline const_velocity
+    python stages/evaluate.py --baseline damping_law    # u = Ka (f_s - f_r), the trial's Ka
 
-Writes metrics/evaluate/<name>.json and plots/evaluate/<name>.csv.
+Writes metrics/evaluate/<name>.json and plots/evaluate/<name>.csv; the ranking Spearman
+uses data/ranking/states.npz (the ranking stage) when it exists.
 """
 
 import argparse
+from pathlib import Path
 
 import torch
 
@@ -23,11 +26,14 @@ def main() -> None:
     name = args.baseline or args.name
     params = load_params()
     torch.set_num_threads(params.train.num_threads)
+    states = Path("data/ranking/states.npz")
     metrics = evaluate_variant(
-        params, name, "data/blocks", "models", f"metrics/evaluate/{name}.json", f"plots/evaluate/{name}.csv"
+        params, name, "data/blocks", "models", f"metrics/evaluate/{name}.json", f"plots/evaluate/{name}.csv",
+        ranking_states=states if states.exists() else None,
     )
     key = f"test_mse_h{params.evaluate.test_horizon}_mm2"
-    print(f"{name}: test MSE (H={params.evaluate.test_horizon}) {metrics[key]} mm^2")
+    print(f"{name}: test MSE (H={params.evaluate.test_horizon}) {metrics[key]} mm^2; "
+          f"per regime {metrics.get('test_mse_mm2')}; ranking Spearman {metrics.get('ranking_spearman')}")
 
 
 if __name__ == "__main__":

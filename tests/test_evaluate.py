@@ -39,7 +39,7 @@ def tied_trial(rng, n_blocks: int, m: int) -> np.ndarray:
     return b
 
 
-def oracle(history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
+def oracle(history: torch.Tensor, future_f_r: torch.Tensor, ka=None) -> torch.Tensor:
     """Perfect on tied trials: the displacement of a block is its reference force."""
     return future_f_r.clone()
 
@@ -155,7 +155,7 @@ def test_evaluate_variant_writes_metrics_and_curve_for_every_seed(tmp_path, para
     curves = []
     for s in (0, 1):
         model, _ = load_model(models / "lstm" / f"seed{s}")
-        curves.append(ev.horizon_mse(lambda h, f: rollout(model, h, f), blocks / "val.npz", norm, L, H, 64))
+        curves.append(ev.horizon_mse(lambda h, f, ka: rollout(model, h, f), blocks / "val.npz", norm, L, H, 64))
     np.testing.assert_allclose(metrics["per_seed"]["seed1"]["val_mse_by_horizon_mm2"], curves[1], rtol=1e-8)
     np.testing.assert_allclose(metrics["val_mse_by_horizon_mm2"], np.mean(curves, axis=0), rtol=1e-8)
     np.testing.assert_allclose(metrics["val_mse_by_horizon_mm2_std"], np.std(curves, axis=0, ddof=1), rtol=1e-6)
@@ -163,7 +163,8 @@ def test_evaluate_variant_writes_metrics_and_curve_for_every_seed(tmp_path, para
 
     with out_p.open() as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == ["horizon", "horizon_s", "mse_mm2", "mse_mm2_std", "mse_mm2_seed0", "mse_mm2_seed1"]
+    assert list(rows[0]) == ["horizon", "horizon_s", "mse_mm2", "mse_mm2_std", "mse_mm2_seed0", "mse_mm2_seed1",
+                            "mse_mm2_tracking", "mse_mm2_tracking_std", "mse_mm2_exploration", "mse_mm2_exploration_std"]
     assert [int(r["horizon"]) for r in rows] == list(range(1, H + 1))
     block_s = params.preprocess.block_size / params.sim.control_hz
     assert float(rows[-1]["horizon_s"]) == pytest.approx(H * block_s)
@@ -179,7 +180,7 @@ def test_baseline_uses_the_same_code_path(tmp_path, params):
     direct = ev.horizon_mse(ev.const_velocity, blocks / "val.npz", norm, L, H, 7)
     np.testing.assert_allclose(metrics["val_mse_by_horizon_mm2"], direct, rtol=1e-8)
     assert metrics["seeds"] == [] and "per_seed" not in metrics
-    assert out_p.read_text().splitlines()[0] == "horizon,horizon_s,mse_mm2"
+    assert out_p.read_text().splitlines()[0] == "horizon,horizon_s,mse_mm2,mse_mm2_tracking,mse_mm2_exploration"
     # horizon in seconds from the data's own sampling period when meta.json states it
     meta = json.loads((blocks / "meta.json").read_text())
     (blocks / "meta.json").write_text(json.dumps(dict(meta, step_s=0.01)))

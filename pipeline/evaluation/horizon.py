@@ -2,11 +2,19 @@
 and Table II), and the constant-velocity baseline every learned model must beat.
 
 A *predictor* has the call signature of :func:`pipeline.models.rollout.rollout` with the
-model bound: ``predictor(history, future_f_r) -> dp_hat`` with ``history`` ``B x L x M x 9``
-normalised blocks, ``future_f_r`` ``B x H x M x 3`` normalised reference forces and
-``dp_hat`` ``B x H x M x 3`` normalised predicted displacements.  A learned model is
-``functools.partial(rollout, model)``; :func:`const_velocity` is the baseline.  One
-evaluation function serves both.
+model bound, plus the trials' gain: ``predictor(history, future_f_r, ka) -> dp_hat`` with
+``history`` ``B x L x M x 9`` normalised blocks, ``future_f_r`` ``B x H x M x 3`` normalised
+reference forces, ``ka`` ``B x 3`` the windows' trial Ka and ``dp_hat`` ``B x H x M x 3``
+normalised predicted displacements.  A learned model is :func:`model_predictor` (the
+rollout; it ignores ``ka``); the baselines are :func:`const_velocity` and the damping law
+(:class:`pipeline.models.damping_law.DampingLawPredictor` with each trial's Ka).  One
+evaluation function serves all.
+
+Regimes: every metric is also given per regime of the trials (``trial_regime`` of the
+blocks): ``tracking`` (the paper's tracking controller, whose ``f_r`` is feedback of the
+positions) and ``exploration`` (reference forces held per block, the MPC's regime; see
+:mod:`pipeline.data.exploration`).  A predictor that reads the positions from the tracking
+controller's feedback scores well on tracking and badly on exploration windows.
 
 Error definition (``horizon_error: per block`` in every metrics file):
 
@@ -20,6 +28,9 @@ Error definition (``horizon_error: per block`` in every metrics file):
 * The test MSE at ``H`` is the mean over windows of ``L + H`` blocks, the H predicted blocks
   and their M x 3 entries; *seen* / *unseen* group the windows by the trial's ``trial_role``,
   *total* pools all windows (it is not the mean of the two group means).
+* ``test_mse_mm2.<regime>.<role>.h1`` / ``.h<H>``: on the same windows of ``L + H`` blocks
+  (``H = evaluate.test_horizon``), the first predicted block alone / the mean over the H
+  blocks; ``test_mse_z_mm2`` the same on the Z entries alone (M per block).
 """
 
 from __future__ import annotations
@@ -32,7 +43,7 @@ import math
 import os
 import tempfile
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -41,19 +52,21 @@ from pipeline.config import Params
 from pipeline.data.blocks import FEATURES
 from pipeline.data.datasets import BlocksFormatError, BlockWindows, load_blocks_file
 from pipeline.data.normalise import Normalizer
+from pipeline.models.damping_law import DampingLawPredictor
 from pipeline.models.io import list_seeds, load_model
 from pipeline.models.rollout import rollout  # the one multi-step prediction
 
 # m^2 -> mm^2
 MM2_PER_M2 = 1.0e6
 UNIT = "mm^2"
-BASELINES = ("const_velocity",)
+BASELINES = ("const_velocity", "damping_law")
 ROLES = ("seen", "unseen")
+REGIMES = ("tracking", "exploration")
 SPLIT_ARRAYS = ("blocks", "trial_start", "trial_id", "trial_class", "trial_role")
 # short, so `dvc metrics show` stays readable; the module docstring has the full definition
 DEFINITION = "per block"
 
-Predictor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+Predictor = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 class EvaluationError(ValueError):
@@ -61,7 +74,7 @@ class EvaluationError(ValueError):
 
 
 # --------------------------------------------------------------------------- predictors
-def const_velocity(history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
+def const_velocity(history: torch.Tensor, future_f_r: torch.Tensor, ka: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Constant-velocity extrapolation: every future block repeats the displacements of the
     last history block (the knife keeps moving as it just did, whatever the reference force).
 
@@ -75,9 +88,29 @@ def const_velocity(history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Ten
 
 
 def model_predictor(model: torch.nn.Module) -> Predictor:
-    """The learned model as a predictor: the shared rollout with ``model`` bound."""
+    """The learned model as a predictor: the shared rollout with ``model`` bound (``ka`` is
+    not a model input; it is ignored)."""
     model.eval()
-    return functools.partial(rollout, model)
+    bound = functools.partial(rollout, model)
+
+    def predict(history: torch.Tensor, future_f_r: torch.Tensor, ka: Optional[torch.Tensor] = None) -> torch.Tensor:
+        return bound(history, future_f_r)
+
+    return predict
+
+
+def damping_law_predictor(normalizer: Normalizer, dt: float) -> Predictor:
+    """The damping-law baseline: ``u = Ka (f_s - f_r)`` integrated with each window's trial
+    Ka and ``f_s`` held at the last history block (:mod:`pipeline.models.damping_law`)."""
+    law = DampingLawPredictor(normalizer, dt)
+
+    def predict(history: torch.Tensor, future_f_r: torch.Tensor, ka: Optional[torch.Tensor] = None) -> torch.Tensor:
+        if ka is None or not bool(torch.all(torch.isfinite(ka))):
+            raise EvaluationError("damping_law: a window's trial has no Ka (trial_ka NaN in the blocks file; "
+                                  "re-run preprocess on trials whose meta has gains.ka or ka)")
+        return law(history, future_f_r, ka)
+
+    return predict
 
 
 # --------------------------------------------------------------------------- split files
@@ -104,36 +137,38 @@ def window_errors(
     normalizer: Normalizer,
     batch_size: int,
 ) -> np.ndarray:
-    """Squared error of every window and predicted block, summed over its M x 3 entries.
+    """Squared error of every window, predicted block and axis, summed over its M steps.
 
     Each batch of windows (:class:`pipeline.data.datasets.BlockWindows`) gives the predictor
-    the ``B x L x M x 9`` history and the future ``B x H x M x 3`` reference forces; its
-    ``B x H x M x 3`` prediction is compared with the true displacements after
-    denormalisation.  Returns ``(NW, H)`` float64 in mm^2.
+    the ``B x L x M x 9`` history, the future ``B x H x M x 3`` reference forces and the
+    windows' trial Ka ``B x 3``; its ``B x H x M x 3`` prediction is compared with the true
+    displacements after denormalisation.  Returns ``(NW, H, 3)`` float64 in mm^2.
     """
     # denormalising a difference only scales it: (a*s + m) - (b*s + m) = (a - b)*s
     scale = torch.as_tensor(normalizer.std[FEATURES["dp"]], dtype=torch.float64)
-    out = np.empty((len(windows), windows.horizon), dtype=np.float64)
+    out = np.empty((len(windows), windows.horizon, 3), dtype=np.float64)
     with torch.inference_mode():
         for start in range(0, len(windows), batch_size):
             idx = torch.arange(start, min(start + batch_size, len(windows)))
             hist, future, _ = windows.batch(idx)
             true_dp = future[..., FEATURES["dp"]]
-            pred = predictor(hist, future[..., FEATURES["f_r"]])
+            pred = predictor(hist, future[..., FEATURES["f_r"]], windows.ka[idx])
             if pred.shape != true_dp.shape:
                 raise EvaluationError(
                     f"predictor returned shape {tuple(pred.shape)}, expected {tuple(true_dp.shape)} (B x H x M x 3)"
                 )
             err = (pred.double() - true_dp.double()) * scale
-            out[start:start + len(idx)] = (err.square() * MM2_PER_M2).sum(dim=(2, 3)).numpy()
+            out[start:start + len(idx)] = (err.square() * MM2_PER_M2).sum(dim=2).numpy()
     return out
 
 
-def _windows(split_npz: Path | str, history: int, horizon: int) -> BlockWindows:
-    windows = BlockWindows(split_npz, history=history, horizon=horizon)
+def _windows(split_npz: Path | str, history: int, horizon: int,
+             regimes: Optional[Sequence[str]] = None) -> BlockWindows:
+    windows = BlockWindows(split_npz, history=history, horizon=horizon, regimes=regimes)
     if len(windows) == 0:
+        which = f" of regime {'/'.join(regimes)}" if regimes else ""
         raise EvaluationError(
-            f"{split_npz}: no trial has {history} + {horizon} blocks (history + horizon); "
+            f"{split_npz}: no trial{which} has {history} + {horizon} blocks (history + horizon); "
             "lower evaluate.max_horizon / evaluate.test_horizon or collect longer trials"
         )
     return windows
@@ -146,12 +181,23 @@ def horizon_mse(
     history: int,
     max_horizon: int,
     batch_size: int,
+    regimes: Optional[Sequence[str]] = None,
 ) -> np.ndarray:
     """(max_horizon,) per-block MSE in mm^2 of a recursive rollout of ``max_horizon`` blocks
-    over every window of the split (entry h-1 is the error of the h-th predicted block)."""
-    windows = _windows(split_npz, history, max_horizon)
-    errors = window_errors(predictor, windows, normalizer, batch_size)  # NW x H
+    over every window of the split (entry h-1 is the error of the h-th predicted block);
+    ``regimes``: only the windows of trials of these regimes."""
+    windows = _windows(split_npz, history, max_horizon, regimes)
+    errors = window_errors(predictor, windows, normalizer, batch_size).sum(axis=2)  # NW x H
     return errors.mean(axis=0) / (windows.block_size * 3)
+
+
+def _regime_curve(predictor: Predictor, split_npz: Path | str, normalizer: Normalizer, history: int,
+                  max_horizon: int, batch_size: int, regime: str) -> Optional[np.ndarray]:
+    """:func:`horizon_mse` of one regime, None if the split has no such window."""
+    try:
+        return horizon_mse(predictor, split_npz, normalizer, history, max_horizon, batch_size, [regime])
+    except EvaluationError:
+        return None
 
 
 def test_mse(
@@ -167,13 +213,48 @@ def test_mse(
     A role without a window (no trial, or none long enough) is ``None``."""
     windows = _windows(split_npz, history, horizon)
     roles = _trial_roles(split_npz)[windows.trial.numpy()]  # (NW,) role of each window
-    errors = window_errors(predictor, windows, normalizer, batch_size)  # NW x H
+    errors = window_errors(predictor, windows, normalizer, batch_size).sum(axis=2)  # NW x H
     per_window = errors.mean(axis=1) / (windows.block_size * 3)  # every window has H x M x 3 entries
     out: Dict[str, Optional[float]] = {}
     for role in ROLES:
         mask = roles == role
         out[role] = float(per_window[mask].mean()) if mask.any() else None
     out["total"] = float(per_window.mean())
+    return out
+
+
+def regime_table(
+    predictor: Predictor,
+    split_npz: Path | str,
+    normalizer: Normalizer,
+    history: int,
+    horizon: int,
+    batch_size: int,
+) -> Dict[str, dict]:
+    """Test MSE per regime, role and horizon, all axes and Z alone.
+
+    Returns ``{"xyz": T, "z": T}`` with ``T[regime][role] = {"h1": .., "h<H>": ..}`` (mm^2;
+    regime ``tracking`` | ``exploration``, role ``seen`` | ``unseen`` | ``total``; None
+    without a window), on the windows of ``L + horizon`` blocks (see the module docstring)."""
+    windows = _windows(split_npz, history, horizon)
+    roles = _trial_roles(split_npz)[windows.trial.numpy()]
+    regimes = windows.regime
+    errors = window_errors(predictor, windows, normalizer, batch_size)  # NW x H x 3
+    M = windows.block_size
+    per_axes = {"xyz": (errors.sum(axis=2), 3 * M), "z": (errors[..., 2], M)}  # NW x H, entries per block
+    out: Dict[str, dict] = {}
+    for name, (err, entries) in per_axes.items():
+        table: Dict[str, dict] = {}
+        for regime in REGIMES:
+            table[regime] = {}
+            for role in ROLES + ("total",):
+                mask = (regimes == regime) & ((roles == role) if role != "total" else True)
+                if not np.any(mask):
+                    table[regime][role] = {"h1": None, f"h{horizon}": None}
+                    continue
+                table[regime][role] = {"h1": float(err[mask, 0].mean() / entries),
+                                       f"h{horizon}": float(err[mask].mean() / entries)}
+        out[name] = table
     return out
 
 
@@ -217,11 +298,26 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def _nested_mean_std(values: Sequence[Any]) -> tuple[Any, Any]:
+    """Mean and sample std over seeds of equally shaped nested dicts of numbers / None."""
+    first = values[0]
+    if isinstance(first, dict):
+        pairs = {k: _nested_mean_std([v[k] for v in values]) for k in first}
+        return {k: m for k, (m, _) in pairs.items()}, {k: sd for k, (_, sd) in pairs.items()}
+    if isinstance(first, (int, np.integer)) and not isinstance(first, bool):
+        return int(first), None  # counts (e.g. ranking states skipped) are the same for every seed
+    m, sd = _mean_std(values)
+    return _round(m), _round(sd)
+
+
 def summarise(
     per_seed_horizon: Dict[int, np.ndarray],
     per_seed_test: Dict[int, Dict[str, Optional[float]]],
     test_horizon: int,
     block_s: float,
+    per_seed_regime_curves: Optional[Dict[int, Dict[str, Optional[np.ndarray]]]] = None,
+    per_seed_tables: Optional[Dict[int, Dict[str, dict]]] = None,
+    per_seed_ranking: Optional[Dict[int, Dict[str, Any]]] = None,
 ) -> tuple[dict, List[dict]]:
     """Metrics dict and CSV rows from the per-seed results (mean and std over seeds when there
     are several; per-seed values are kept)."""
@@ -245,6 +341,23 @@ def summarise(
         "seeds": seeds,
         "horizon_error": DEFINITION,
     }
+    regime_curves: Dict[str, Optional[np.ndarray]] = {}
+    if per_seed_regime_curves:
+        for regime in REGIMES:
+            got = [per_seed_regime_curves[s].get(regime) for s in seeds]
+            regime_curves[regime] = None if any(g is None for g in got) else np.stack(got)  # S x max_horizon
+        metrics["val_mse_by_regime_mm2"] = {
+            r: (None if c is None else [_round(v) for v in c.mean(axis=0)]) for r, c in regime_curves.items()}
+    if per_seed_tables:
+        tables_mean, tables_std = _nested_mean_std([per_seed_tables[s] for s in seeds])
+        metrics["test_mse_mm2"], metrics["test_mse_z_mm2"] = tables_mean["xyz"], tables_mean["z"]
+        if several:
+            metrics["test_mse_mm2_std"], metrics["test_mse_z_mm2_std"] = tables_std["xyz"], tables_std["z"]
+    if per_seed_ranking:
+        rank_mean, rank_std = _nested_mean_std([per_seed_ranking[s] for s in seeds])
+        metrics["ranking_spearman"] = rank_mean
+        if several:
+            metrics["ranking_spearman_std"] = {k: v for k, v in rank_std.items() if k != "skipped"}
     if several:
         metrics[f"{key}_std"] = test_std
         metrics["val_mse_by_horizon_mm2_std"] = [_round(v) for v in std_curve]
@@ -253,6 +366,11 @@ def summarise(
                          "val_mse_by_horizon_mm2": [_round(v) for v in per_seed_horizon[s]]}
             for s in seeds
         }
+        for s in seeds:
+            if per_seed_tables:
+                metrics["per_seed"][f"seed{s}"]["test_mse_mm2"] = _nested_mean_std([per_seed_tables[s]["xyz"]])[0]
+            if per_seed_ranking:
+                metrics["per_seed"][f"seed{s}"]["ranking_spearman"] = _nested_mean_std([per_seed_ranking[s]])[0]
     rows = []
     for h in range(1, len(mean_curve) + 1):
         row = {"horizon": h, "horizon_s": _round(h * block_s), "mse_mm2": _round(mean_curve[h - 1])}
@@ -260,6 +378,11 @@ def summarise(
             row["mse_mm2_std"] = _round(std_curve[h - 1])
             for s in seeds:
                 row[f"mse_mm2_seed{s}"] = _round(float(per_seed_horizon[s][h - 1]))
+        for regime, c in regime_curves.items():
+            # "nan" (not empty) keeps the column numeric when a regime has no validation window
+            row[f"mse_mm2_{regime}"] = "nan" if c is None else _round(float(c[:, h - 1].mean()))
+            if several:
+                row[f"mse_mm2_{regime}_std"] = "nan" if c is None else _round(float(c[:, h - 1].std(ddof=1)))
         rows.append(row)
     return metrics, rows
 
@@ -279,11 +402,14 @@ def evaluate_variant(
     models_dir: Path | str,
     out_metrics: Path | str,
     out_plot: Path | str,
+    ranking_states: Path | str | None = None,
 ) -> dict:
-    """Evaluate model variant ``name`` (every seed of ``train.seeds``) or the baseline
-    ``const_velocity``: the per-block validation MSE curve to ``evaluate.max_horizon`` and the
-    test MSE at ``evaluate.test_horizon`` (seen / unseen / total).  Writes the metrics JSON and
-    the MSE-vs-horizon CSV; returns the metrics dict."""
+    """Evaluate model variant ``name`` (every seed of ``train.seeds``) or a baseline
+    (``const_velocity``, ``damping_law``): the per-block validation MSE curve to
+    ``evaluate.max_horizon`` (all windows and per regime), the test MSE at
+    ``evaluate.test_horizon`` (seen / unseen / total; per regime, role, h1 / hH, all axes and
+    Z) and, with ``ranking_states`` (``data/ranking/states.npz``), the ranking Spearman.
+    Writes the metrics JSON and the MSE-vs-horizon CSV; returns the metrics dict."""
     blocks_dir, models_dir = Path(blocks_dir), Path(models_dir)
     ev = params.evaluate
     history = params.preprocess.history_blocks
@@ -307,10 +433,21 @@ def evaluate_variant(
     # the data's own sampling period (preprocess writes it to meta.json), else the params'
     meta_path = blocks_dir / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    block_s = block_size * float(meta.get("step_s", 1.0 / params.sim.control_hz))
+    step_s = float(meta.get("step_s", 1.0 / params.sim.control_hz))
+    block_s = block_size * step_s
+    states = None
+    if ranking_states is not None:
+        from pipeline.evaluation.ranking import RankingError, RankingStates
 
-    if name in BASELINES:
+        try:
+            states = RankingStates.load(ranking_states)
+        except RankingError as exc:
+            raise EvaluationError(str(exc)) from exc
+
+    if name == "const_velocity":
         predictors: Dict[int, Predictor] = {-1: const_velocity}
+    elif name == "damping_law":
+        predictors = {-1: damping_law_predictor(normalizer, step_s)}
     else:
         predictors = {}
         for seed, d in _seed_dirs(params, name, models_dir).items():
@@ -324,11 +461,22 @@ def evaluate_variant(
 
     per_seed_horizon: Dict[int, np.ndarray] = {}
     per_seed_test: Dict[int, Dict[str, Optional[float]]] = {}
+    per_seed_curves: Dict[int, Dict[str, Optional[np.ndarray]]] = {}
+    per_seed_tables: Dict[int, Dict[str, dict]] = {}
+    per_seed_ranking: Dict[int, Dict[str, Any]] = {}
     for seed, predictor in predictors.items():
         per_seed_horizon[seed] = horizon_mse(predictor, val_npz, normalizer, history, ev.max_horizon, ev.batch_size)
+        per_seed_curves[seed] = {r: _regime_curve(predictor, val_npz, normalizer, history, ev.max_horizon,
+                                                  ev.batch_size, r) for r in REGIMES}
         per_seed_test[seed] = test_mse(predictor, test_npz, normalizer, history, ev.test_horizon, ev.batch_size)
+        per_seed_tables[seed] = regime_table(predictor, test_npz, normalizer, history, ev.test_horizon, ev.batch_size)
+        if states is not None:
+            from pipeline.evaluation.ranking import ranking_spearman
 
-    metrics, rows = summarise(per_seed_horizon, per_seed_test, ev.test_horizon, block_s)
+            per_seed_ranking[seed] = ranking_spearman(predictor, states, normalizer, params)
+
+    metrics, rows = summarise(per_seed_horizon, per_seed_test, ev.test_horizon, block_s,
+                              per_seed_curves, per_seed_tables, per_seed_ranking or None)
     if name in BASELINES:
         metrics["seeds"] = []  # deterministic: no training seed
     _write_atomic(Path(out_metrics), json.dumps(metrics, indent=2, sort_keys=True) + "\n")
