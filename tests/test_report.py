@@ -120,7 +120,7 @@ def test_tables_carry_the_numbers_of_the_files(tmp_path, params):
     assert t2[labels["lstm_c"]][:3] == ["not run"] * 3  # missing file: not invented
     # the order of the rows is the params order, baseline last
     table_rows = [r[0] for r in [t for t in parse_tables(md) if "Seen (mm^2)" in t[0]][0][1:]]
-    assert table_rows == [labels[n] for n in params.models] + [rp.EVAL_BASELINE[1]]
+    assert table_rows == [labels[n] for n in params.models] + [rp.EVAL_BASELINE[1], rp.DAMPING_BASELINE[1]]
 
     curve = find_table(md, "h (blocks)", "(mm^2)")
     col = curve["header"].index(f"{labels['lstm_lr_c']} (mm^2)") - 1
@@ -205,3 +205,25 @@ def test_report_reads_what_the_evaluate_stage_writes(tmp_path, params):
     assert [num(curve[str(h)][1]) for h in range(1, params.evaluate.max_horizon + 1)] == pytest.approx(
         m["val_mse_by_horizon_mm2"], rel=1e-3)
     assert (tmp_path / "reports" / "mse_vs_horizon.png").exists()
+
+
+def test_regime_and_ranking_tables_carry_the_numbers(tmp_path, params):
+    make_run(tmp_path, np.random.default_rng(1))
+    path = tmp_path / "metrics" / "evaluate" / "lstm.json"
+    m = json.loads(path.read_text())
+    table = {r: {ro: {"h1": 0.1 + i + 0.01 * j, "h2": 0.2 + i + 0.01 * j} for j, ro in enumerate(("seen", "unseen", "total"))}
+             for i, r in enumerate(("tracking", "exploration"))}
+    m["test_mse_mm2"], m["test_mse_z_mm2"] = table, table
+    m["ranking_spearman"] = {"seen": 0.81, "unseen": 0.62, "total": 0.7, "skipped": 1}
+    path.write_text(json.dumps(m))
+    rows = ["horizon,horizon_s,mse_mm2,mse_mm2_tracking,mse_mm2_exploration"]
+    rows += [f"{h},{0.05 * h:.2f},{0.1 * h},{0.05 * h},{0.3 * h}" for h in range(1, 5)]
+    _write(tmp_path / "plots" / "evaluate" / "lstm.csv", "\n".join(rows) + "\n")
+    md = rp.write_report(params, tmp_path, "reports").read_text()
+    label = params.models["lstm"].label
+    regime = find_table(md, "Model", "exploration seen h1")
+    assert num(regime[label][4]) == pytest.approx(1.1) and num(regime[label][7]) == pytest.approx(1.21)
+    rank = find_table(md, "Model", "states skipped")
+    assert [num(x) for x in rank[label][:3]] == [0.81, 0.62, 0.7] and rank[label][3] == "1"
+    assert (tmp_path / "reports" / "mse_vs_horizon_exploration.png").exists()
+    assert "mse_vs_horizon_exploration.png" in md

@@ -4,13 +4,15 @@ Inputs (all relative to the project root; any that is missing is reported as "no
 never filled in):
 
 * ``metrics/evaluate/<name>.json`` + ``plots/evaluate/<name>.csv`` for every model of
-  ``params.models`` and the ``const_velocity`` baseline (Table II, Fig. 3);
+  ``params.models`` and the ``const_velocity`` and ``damping_law`` baselines (Table II,
+  Fig. 3; per regime ``tracking`` / ``exploration`` and the ranking Spearman when present);
 * ``metrics/embedding.json`` + ``plots/embedding.png`` (Fig. 2);
 * ``metrics/mpc/<name>.json`` + ``plots/mpc/<name>/trajectories.csv`` for every model and the
   ``tracking`` baseline (Table I, Fig. 4);
 * ``data/blocks/meta.json`` (data sizes).
 
-Outputs: ``reports/report.md``, ``reports/mse_vs_horizon.png``, ``reports/embedding.png``,
+Outputs: ``reports/report.md``, ``reports/mse_vs_horizon.png`` (+ ``mse_vs_horizon_<regime>.png``
+when the curves have per-regime columns), ``reports/embedding.png``,
 ``reports/sawing_<class>.png`` for each of ``report.sawing_classes``.  The report holds no
 time stamp: the same inputs give byte-identical files.
 """
@@ -34,6 +36,9 @@ from pipeline.evaluation import figures
 NOT_RUN = "not run"
 MISSING_VALUE = "n/a"  # the file exists but holds no value (e.g. no unseen trials)
 EVAL_BASELINE = ("const_velocity", "Constant velocity (baseline)")
+DAMPING_BASELINE = ("damping_law", "Damping law (baseline)")
+REGIMES = ("tracking", "exploration")
+RANKING_ROLES = ("seen", "unseen", "total")
 MPC_BASELINE = ("tracking", "Tracking controller (baseline)")
 PACKAGES = ("torch", "lightning", "pybullet", "dvc", "optuna")
 MPC_METRICS = (
@@ -156,6 +161,7 @@ class RunFiles:
     embedding_png: Optional[Path]
     blocks_meta: Optional[dict]
     test_horizon: Optional[int] = None
+    damping_baseline: Optional[Variant] = None
 
 
 def _test_horizon(variants: Sequence[Variant]) -> Optional[int]:
@@ -207,8 +213,14 @@ def load_run(params: Params, root: Path | str) -> RunFiles:
         embedding_png=png if png.exists() else None,
         blocks_meta=read_json(root / "data" / "blocks" / "meta.json"),
     )
-    run.test_horizon = _test_horizon(variants + [eval_baseline])
+    run.damping_baseline = variant(*DAMPING_BASELINE, baseline=True)
+    run.test_horizon = _test_horizon(variants + [eval_baseline, run.damping_baseline])
     return run
+
+
+def _eval_rows(run: RunFiles) -> List[Variant]:
+    """The learned variants and the prediction baselines, in table order."""
+    return run.variants + [run.eval_baseline] + ([run.damping_baseline] if run.damping_baseline else [])
 
 
 def package_versions() -> Dict[str, str]:
@@ -279,7 +291,7 @@ def _prediction_section(run: RunFiles) -> List[str]:
         "",
     ]
     rows = []
-    for v in run.variants + [run.eval_baseline]:
+    for v in _eval_rows(run):
         if v.evaluate is None:
             rows.append((v.label, NOT_RUN, NOT_RUN, NOT_RUN, "-"))
             continue
@@ -287,22 +299,63 @@ def _prediction_section(run: RunFiles) -> List[str]:
         rows.append((v.label, *(fmt_mean_std(mean.get(p), std.get(p)) for p in ("seen", "unseen", "total")),
                      _seeds_note(v.evaluate)))
     lines += table(["Model", "Seen (mm^2)", "Unseen (mm^2)", "Total (mm^2)", "seeds"], rows)
-    lines += ["", MSE_DEFINITION]
-    return lines + [""]
+    lines += ["", MSE_DEFINITION, ""]
+    lines += _regime_tables(run, h)
+    lines += _ranking_table(run)
+    return lines
 
 
-def _curve_arrays(v: Variant) -> figures.Curve:
+def _regime_tables(run: RunFiles, h: int) -> List[str]:
+    """Test MSE per regime and role at h = 1 and h = H (all axes, then Z alone)."""
+    rows_v = [v for v in _eval_rows(run) if v.evaluate is not None and "test_mse_mm2" in v.evaluate]
+    if not rows_v:
+        return []
+    lines = ["Per regime (`tracking`: the tracking controller, whose f_r is feedback of the positions; "
+             "`exploration`: f_r held per block, the MPC's regime), on the windows of L + H blocks: "
+             f"h1 = the first predicted block, h{h} = the mean over the {h} blocks (mm^2).", ""]
+    header = ["Model"] + [f"{r} {ro} {hk}" for r in REGIMES for ro in ("seen", "unseen") for hk in ("h1", f"h{h}")]
+    for key, title in (("test_mse_mm2", "All axes"), ("test_mse_z_mm2", "Z alone")):
+        rows = []
+        for v in rows_v:
+            t, sd = v.evaluate.get(key) or {}, v.evaluate.get(f"{key}_std") or {}
+            cells = []
+            for r in REGIMES:
+                for ro in ("seen", "unseen"):
+                    for hk in ("h1", f"h{h}"):
+                        cell = ((t.get(r) or {}).get(ro) or {}).get(hk)
+                        std = ((sd.get(r) or {}).get(ro) or {}).get(hk)
+                        cells.append(fmt_mean_std(cell, std))
+            rows.append([v.label] + cells)
+        lines += [f"{title}:", ""] + table(header, rows) + [""]
+    return lines
+
+
+def _ranking_table(run: RunFiles) -> List[str]:
+    rows_v = [v for v in _eval_rows(run) if v.evaluate is not None and "ranking_spearman" in v.evaluate]
+    if not rows_v:
+        return []
+    lines = ["Ranking of the MPC's candidates: Spearman correlation between the model's and the "
+             "simulator's costs of the same candidates at decision states of the test exploration "
+             "trials, mean over states (1 = the physics' order).", ""]
+    rows = []
+    for v in rows_v:
+        r, sd = v.evaluate["ranking_spearman"], v.evaluate.get("ranking_spearman_std") or {}
+        rows.append([v.label] + [fmt_mean_std(r.get(k), sd.get(k)) for k in RANKING_ROLES] + [fmt(r.get("skipped"))])
+    return lines + table(["Model", "Seen", "Unseen", "Total", "states skipped"], rows) + [""]
+
+
+def _curve_arrays(v: Variant, column: str = "mse_mm2") -> figures.Curve:
     c = v.curve
     assert c is not None
-    std = np.asarray(c["mse_mm2_std"], dtype=float) if "mse_mm2_std" in c else None
-    return figures.Curve(v.label, np.asarray(c["horizon_s"], dtype=float), np.asarray(c["mse_mm2"], dtype=float),
+    std = np.asarray(c[f"{column}_std"], dtype=float) if f"{column}_std" in c else None
+    return figures.Curve(v.label, np.asarray(c["horizon_s"], dtype=float), np.asarray(c[column], dtype=float),
                          std, dashed=v.is_baseline)
 
 
 def _horizon_section(run: RunFiles, out_dir: Path) -> List[str]:
     lines = ["## MSE vs horizon (Fig. 3)", ""]
-    with_curves = [v for v in run.variants + [run.eval_baseline] if v.curve is not None]
-    missing = [v.label for v in run.variants + [run.eval_baseline] if v.curve is None]
+    with_curves = [v for v in _eval_rows(run) if v.curve is not None]
+    missing = [v.label for v in _eval_rows(run) if v.curve is None]
     if not with_curves:
         return lines + [f"plots/evaluate: {NOT_RUN}", ""]
     curves = [_curve_arrays(v) for v in with_curves]
@@ -324,7 +377,19 @@ def _horizon_section(run: RunFiles, out_dir: Path) -> List[str]:
                 row.append(fmt_mean_std(float(c.mse[i]), None if c.std is None else float(c.std[i])))
         rows.append(row)
     lines += table(["h (blocks)", "t (s)"] + [f"{v.label} (mm^2)" for v in with_curves], rows)
-    return lines + [""]
+    lines += [""]
+    for regime in REGIMES:
+        col = f"mse_mm2_{regime}"
+        have = [v for v in with_curves if col in v.curve and not np.all(np.isnan(np.asarray(v.curve[col], float)))]
+        if not have:
+            continue
+        name = f"mse_vs_horizon_{regime}.png"
+        figures.mse_vs_horizon([_curve_arrays(v, col) for v in have], out_dir / name)
+        lines += [f"Validation windows of the {regime} trials only:", "", f"![MSE vs horizon, {regime}]({name})", ""]
+        rows = [[h, fmt(float(s_))] + [fmt(float(v.curve[col][i])) for v in have]
+                for i, (h, s_) in enumerate(zip(horizons, seconds))]
+        lines += table(["h (blocks)", "t (s)"] + [f"{v.label} (mm^2)" for v in have], rows) + [""]
+    return lines
 
 
 def _embedding_section(run: RunFiles, out_dir: Path) -> List[str]:
