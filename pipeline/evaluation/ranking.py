@@ -239,6 +239,7 @@ class PredictorScorer(ModelScorer):
     def __call__(self, candidates: torch.Tensor) -> torch.Tensor:
         with torch.inference_mode():
             dp = self.predictor(self.history, self.future_forces(candidates), self.ka)  # K x H x M x 3
+            dp = dp.expand(candidates.shape[0], -1, -1, -1)  # a candidate-blind predictor returns 1 row
             dp = dp * self.dp_std + self.dp_mean  # metres
             p = absolute_positions(dp, torch.zeros(3))  # relative to p_last
             origin = self.p_last

@@ -1,0 +1,171 @@
+"""Regimes in the blocks, the leak test, the damping-law baseline on data, the ranking metric.
+
+Synthetic trials obey the damping law exactly (``p_{n+1} = p_n + Ka (f_s - f_r) dt``, a spring
+contact in Z).  Tracking trials use the tracking controller ``f_r = Ka^-1 (Kp (p - p_d) - ṗ_d)``,
+whose reference force encodes the positions; exploration trials hold random forces per block.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.config import PROJECT_ROOT, load_params
+from pipeline.data.datasets import BlockWindows
+from pipeline.data.normalise import Normalizer
+from pipeline.data.preprocess import preprocess
+from pipeline.data.trial import Trial, save_trial
+from pipeline.evaluation import horizon as ev
+from pipeline.evaluation.ranking import RankingStates, ranking_spearman, spearman
+
+DT, M = 0.005, 10
+KA, KP = 0.004, 2.0
+V_D = np.array([0.0, 0.0, -0.004])  # the tracking trajectory: descent at 4 mm/s
+
+
+def _contact(z: float) -> float:
+    return 800.0 * max(0.0, 0.03 - z)  # N, pressing up once below 3 cm
+
+
+def _trial(regime: str, rng: np.random.Generator, n: int = 400) -> tuple:
+    p = np.zeros((n, 3))
+    f_s = np.zeros((n, 3))
+    f_r = np.zeros((n, 3))
+    p[0] = (0.4, 0.0, 0.04)
+    held = rng.uniform([-15, 0], [15, 20], size=(n // M + 1, 2))
+    for i in range(n):
+        f_s[i] = (0.0, 0.0, _contact(p[i, 2]))
+        if regime == "tracking":
+            p_d = p[0] + V_D * i * DT
+            f_r[i] = (KP * (p[i] - p_d) - V_D) / KA
+        else:
+            f_r[i] = (0.0, *held[i // M])
+        if i + 1 < n:
+            p[i + 1] = p[i] + KA * (f_s[i] - f_r[i]) * DT
+    return p, f_s, f_r
+
+
+@pytest.fixture(scope="module")
+def blocks(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("regimes")
+    rng = np.random.default_rng(0)
+    params = load_params(PROJECT_ROOT, profiles=["test"])
+    for split, role, cls in (("train", "seen", "banana"), ("val", "seen", "banana"), ("test", "seen", "banana"),
+                             ("test", "unseen", "cheese")):
+        for regime in ("tracking", "exploration"):
+            p, f_s, f_r = _trial(regime, rng)
+            meta = {"trial_id": f"{split}_{regime}", "class": cls, "role": role, "split": split,
+                    "regime": regime, "gains": {"ka": [KA] * 3}}
+            save_trial(Trial(t=np.arange(len(p)) * DT, p=p, f_s=f_s, f_r=f_r, p_d=np.full_like(p, np.nan), meta=meta),
+                       root / "trials" / cls / f"{split}_{regime}.npz")
+    preprocess(params, root / "trials", root / "blocks")
+    return root / "blocks"
+
+
+def leaky_predictor(normalizer: Normalizer):
+    """Reads the positions out of the tracking controller's f_r: p = p_d + (Ka f_r + ṗ_d) / Kp,
+    so Δp = Δp_d + Ka/Kp Δf_r (it knows the controller's gains and descent rate)."""
+
+    def predict(history, future_f_r, ka=None):
+        f_hist = torch.as_tensor(normalizer.denormalize(history[:, -1, -1, 6:9].double().numpy(), "f_r"))  # B x 3
+        f = torch.as_tensor(normalizer.denormalize(future_f_r.double().numpy(), "f_r"))  # B x H x M x 3
+        B, H = f.shape[:2]
+        flat = torch.cat([f_hist.unsqueeze(1), f.reshape(B, H * M, 3)], dim=1)  # B x (1 + HM) x 3
+        p_rel = (KA / KP) * (flat - flat[:, :1]) + torch.as_tensor(V_D) * DT * torch.arange(H * M + 1).reshape(1, -1, 1)
+        p_rel = p_rel[:, 1:].reshape(B, H, M, 3)
+        prev = torch.cat([torch.zeros(B, 1, 1, 3, dtype=p_rel.dtype), p_rel[:, :-1, -1:]], dim=1)
+        dp = p_rel - prev
+        return torch.as_tensor(normalizer.normalize(dp.numpy(), "dp"), dtype=history.dtype)
+
+    return predict
+
+
+def test_preprocess_writes_regime_and_ka(blocks):
+    with np.load(blocks / "test.npz") as z:
+        assert sorted(z["trial_regime"].tolist()) == ["exploration", "exploration", "tracking", "tracking"]
+        np.testing.assert_allclose(z["trial_ka"], KA)
+    both = BlockWindows(blocks / "test.npz", 5, 2)
+    only = BlockWindows(blocks / "test.npz", 5, 2, regimes=["exploration"])
+    assert 0 < len(only) < len(both) and set(only.regime.tolist()) == {"exploration"}
+    torch.testing.assert_close(only.ka, torch.full((len(only), 3), KA, dtype=torch.float64))
+
+
+def test_evaluation_catches_a_leak(blocks):
+    norm = Normalizer.load(blocks / "stats.json")
+    leak = ev.regime_table(leaky_predictor(norm), blocks / "test.npz", norm, 5, 3, 64)["xyz"]
+    law = ev.regime_table(ev.damping_law_predictor(norm, DT), blocks / "test.npz", norm, 5, 3, 64)["xyz"]
+    cv = ev.regime_table(ev.const_velocity, blocks / "test.npz", norm, 5, 3, 64)["xyz"]
+    for role in ("seen", "unseen", "total"):
+        for h in ("h1", "h3"):
+            # on tracking data the leak looks perfect: far better than the physics prior ...
+            assert leak["tracking"][role][h] < 1e-3 * law["tracking"][role][h]
+            # ... on exploration data, where f_r is not feedback, it is worse than both baselines
+            assert leak["exploration"][role][h] > 10 * law["exploration"][role][h]
+            assert leak["exploration"][role][h] > cv["exploration"][role][h]
+
+
+def test_damping_law_baseline_on_exact_damping_data(blocks):
+    """Free-space exploration blocks follow the law exactly; in contact f_s is held, so the
+    error grows with the horizon -- checked against the hand-written step loop."""
+    norm = Normalizer.load(blocks / "stats.json")
+    windows = BlockWindows(blocks / "test.npz", 5, 3, regimes=["exploration"])
+    hist, fut, _ = windows.batch(torch.arange(len(windows)))
+    pred = ev.damping_law_predictor(norm, DT)(hist, fut[..., 6:9], windows.ka)
+    i = 0
+    f_s = norm.denormalize(hist[i, -1, :, 3:6].double().numpy(), "f_s")
+    f_r_prev = norm.denormalize(hist[i, -1, -1, 6:9].double().numpy(), "f_r")
+    f_r = norm.denormalize(fut[i, :, :, 6:9].double().numpy(), "f_r")
+    u = KA * (f_s[-1] - f_r_prev)
+    expect = np.zeros((3, M, 3))
+    for h in range(3):
+        acc = u.copy()
+        for m in range(M):
+            expect[h, m] = acc * DT
+            acc = acc + KA * (f_s[m] - f_r[h, m])
+        u = KA * (f_s[-1] - f_r[h, -1])
+    np.testing.assert_allclose(norm.denormalize(pred[i].double().numpy(), "dp"), expect, rtol=1e-4, atol=1e-9)
+    # the trial's Ka is required
+    with pytest.raises(ev.EvaluationError, match="Ka"):
+        ev.damping_law_predictor(norm, DT)(hist, fut[..., 6:9], torch.full((len(windows), 3), float("nan")))
+
+
+# --------------------------------------------------------------------------- ranking
+def test_spearman_ties_inf_and_constant():
+    assert spearman(np.array([1.0, 2.0, 3.0]), np.array([10.0, 20.0, 30.0])) == pytest.approx(1.0)
+    assert spearman(np.array([1.0, 2.0, 3.0]), np.array([3.0, 2.0, 1.0])) == pytest.approx(-1.0)
+    assert spearman(np.array([1.0, 2.0, np.inf]), np.array([1.0, 2.0, 1e9])) == pytest.approx(1.0)
+    assert spearman(np.ones(4), np.arange(4.0)) is None
+
+
+def _states(n: int = 4, K: int = 6, H: int = 3, L: int = 2) -> RankingStates:
+    """Free-space states (f_s = 0) whose true cost falls with the Z push of the candidate."""
+    rng = np.random.default_rng(1)
+    cand = np.zeros((n, K, H, 2))
+    cand[..., 1] = rng.uniform(0, 20, size=(n, K, 1))
+    sim_cost = -cand[:, :, 0, 1]  # known order: the harder the push down, the cheaper
+    hist = np.zeros((n, L, M, 9))
+    return RankingStates(
+        history=hist, p_last=np.tile([0.4, 0.0, 0.05], (n, 1)), f_r_x=np.zeros(n), p_table=np.zeros(n),
+        p_center=np.zeros(n), ka=np.full(n, KA), candidates=cand, sim_cost=sim_cost,
+        role=np.array(["seen", "seen", "unseen", "unseen"][:n]), trial_class=np.array(["a"] * n),
+        trial_id=np.array(["t"] * n), block=np.zeros(n, dtype=np.int64))
+
+
+def test_ranking_metric_on_a_known_order(tmp_path):
+    params = load_params(PROJECT_ROOT, profiles=["test"], overrides=["mpc.cost.c_v=0.0"])
+    norm = Normalizer(mean=np.zeros(9), std=np.ones(9))
+    states = _states()
+    states.save(tmp_path / "s.npz")
+    states = RankingStates.load(tmp_path / "s.npz")
+    law = ev.damping_law_predictor(norm, DT)
+    res = ranking_spearman(law, states, norm, params)
+    assert res["seen"] == pytest.approx(1.0) and res["unseen"] == pytest.approx(1.0) and res["skipped"] == 0
+
+    def backwards(history, future_f_r, ka=None):  # moves up when pushed down
+        return -law(history, future_f_r, ka)
+
+    assert ranking_spearman(backwards, states, norm, params)["total"] == pytest.approx(-1.0)
+    # a predictor blind to the candidates cannot rank: every state is skipped
+    res = ranking_spearman(ev.const_velocity, states, norm, params)
+    assert res["total"] is None and res["skipped"] == len(states)
