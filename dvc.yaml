@@ -9,6 +9,7 @@ plots:
         plots/evaluate/lstm.csv: mse_mm2
         plots/evaluate/lstm_c.csv: mse_mm2
         plots/evaluate/lstm_lr_c.csv: mse_mm2
+        plots/evaluate/lstm_dl.csv: mse_mm2
         plots/evaluate/const_velocity.csv: mse_mm2
         plots/evaluate/damping_law.csv: mse_mm2
       title: Validation MSE of the relative displacements vs horizon (per block)
@@ -22,6 +23,7 @@ plots:
         plots/train/lstm.csv: [train_loss, val_loss]
         plots/train/lstm_c.csv: [train_loss, val_loss]
         plots/train/lstm_lr_c.csv: [train_loss, val_loss]
+        plots/train/lstm_dl.csv: [train_loss, val_loss]
       title: Training curves (val_loss at the current curriculum horizon)
       x_label: epoch
       y_label: MSE (normalised)
@@ -85,6 +87,7 @@ stages:
         - train
         - preprocess.history_blocks
         - preprocess.block_size
+        - sim.control_hz       # lstm_dl integrates the damping law at the control period
       outs:
         - models/${key}
       plots:

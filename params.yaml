@@ -180,6 +180,11 @@ models:                      # one train/evaluate/mpc stage per variant; the pap
     weight_decay: 3.0e-4
     gamma: 0.5
     curriculum: true
+  lstm_dl:                   # beyond the paper: the damping law (Ka identified from the history) + the LSTM as a residual
+    label: LSTM-DL
+    arch: lstm_dl
+    lr: 2.0e-4               # LSTM's row of the paper's table (same schedule: H = 5 throughout)
+    weight_decay: 3.0e-4
 
 train:
   seeds: [0, 1]              # every variant trained and evaluated per seed: tables show mean ± std (default run ~15 min); the MPC uses the first

@@ -211,7 +211,7 @@ class StageConfig:
 @dataclass
 class ModelConfig:
     label: str = ""  # name in tables and figures (e.g. LSTM-lr-c)
-    arch: str = _f("lstm", choices=("lstm", "rnn"))
+    arch: str = _f("lstm", choices=("lstm", "rnn", "lstm_dl"))  # lstm_dl: damping law + LSTM residual
     lr: float = _f(1e-4, gt=0)
     weight_decay: float = _f(0.0, ge=0)
     gamma: Optional[float] = _f(None, gt=0, le=1)  # LR x gamma at each horizon change

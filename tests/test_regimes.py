@@ -169,3 +169,28 @@ def test_ranking_metric_on_a_known_order(tmp_path):
     # a predictor blind to the candidates cannot rank: every state is skipped
     res = ranking_spearman(ev.const_velocity, states, norm, params)
     assert res["total"] is None and res["skipped"] == len(states)
+
+
+def test_lstm_dl_starts_as_the_damping_law_with_identified_ka(blocks):
+    """Untrained (zero output layer) lstm_dl == the damping law with the trial's Ka: on exact
+    damping-law data the Ka identified from the history is the true one."""
+    from pipeline.models import build_model, rollout
+    from pipeline.models.lstm_dl import identify_ka
+
+    norm = Normalizer.load(blocks / "stats.json")
+    model = build_model("lstm_dl", M)
+    model.set_normalizer(norm, DT)
+    windows = BlockWindows(blocks / "test.npz", 5, 3)
+    hist, fut, _ = windows.batch(torch.arange(len(windows)))
+    with torch.inference_mode():
+        got = rollout(model, hist, fut[..., 6:9])
+        law = ev.damping_law_predictor(norm, DT)(hist, fut[..., 6:9], windows.ka)
+    torch.testing.assert_close(got, law, rtol=1e-3, atol=1e-3)
+    phys = lambda part: torch.as_tensor(norm.denormalize(hist[..., FEAT[part]].double().numpy(), part))  # noqa: E731
+    ka = identify_ka(phys("dp"), phys("f_s"), phys("f_r"), DT)
+    torch.testing.assert_close(ka, torch.full_like(ka, KA), rtol=1e-3, atol=0)
+    with pytest.raises(ValueError, match="pairing"):
+        build_model("lstm_dl", M, pairing="next")
+
+
+FEAT = {"dp": slice(0, 3), "f_s": slice(3, 6), "f_r": slice(6, 9)}

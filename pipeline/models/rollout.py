@@ -13,6 +13,10 @@ block ``k+1`` is ``[Δp_k, f_s_k, v_k]``.
 
 Then the model's own prediction ``Δp̂`` is fed back for ``H`` blocks.
 
+Structured models (``lstm_dl``, :mod:`pipeline.models.lstm_dl`) have a ``prior(history,
+future_f_r) -> K x H x M x 3``, a known-physics prediction that the network's output corrects:
+block ``h``'s prediction (returned and fed back) is ``prior[:, h]`` + the network's output.
+
 Unknown future force: at decision time the sensed force of the predicted blocks is not
 known, so the future ``f_s`` is **held at the last measured block's values** (the last
 history block, all its M steps) for every predicted block -- the same choice in training,
@@ -61,6 +65,7 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
         raise ValueError(f"rollout: need L >= 1 and H >= 1, got L={L}, H={H}")
     future_f_r = future_f_r.to(history.dtype)
 
+    prior = model.prior(history, future_f_r).reshape(K, H, 1, 3 * M) if hasattr(model, "prior") else None
     last = history[:, -1]  # B x M x 9
     dp, f_s = last[..., _DP], last[..., _FS]  # B x M x 3 each: the held f_s
     f_s_k = f_s.expand(K, M, 3)
@@ -92,10 +97,14 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
             y, state = model(first.reshape(K, 1, 9 * M), None)
         f_r_of = lambda h: future_f_r[:, h]  # noqa: E731
 
+    if prior is not None:
+        y = y + prior[:, 0]
     preds = [y]  # each K x 1 x 3M
     for h in range(1, H):
         dp_hat = y.reshape(K, M, 3)
         x = torch.cat([dp_hat, f_s_k, f_r_of(h)], dim=-1).reshape(K, 1, 9 * M)
         y, state = model(x, state)
+        if prior is not None:
+            y = y + prior[:, h]
         preds.append(y)
     return torch.cat(preds, dim=1).reshape(K, H, M, 3)

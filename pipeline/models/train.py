@@ -33,6 +33,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 
 from pipeline.config import Params, to_dict
 from pipeline.data.datasets import BlockWindows, window_loader
+from pipeline.data.normalise import Normalizer
 from pipeline.models.early_stopping import early_stopping_callbacks
 from pipeline.models.curriculum import Curriculum, phases_for
 from pipeline.models.io import save_model
@@ -188,7 +189,9 @@ def train_variant(
     start = time.perf_counter()
     with quiet_lightning():
         pl.seed_everything(seed, workers=True, verbose=False)
-        model = build_model(cfg.arch, train_set.block_size, pairing=tc.pairing)
+        model = build_model(cfg.arch, train_set.block_size, pairing="paper" if cfg.arch == "lstm_dl" else tc.pairing)
+        if hasattr(model, "set_normalizer"):  # structured variants compute their prior in physical units
+            model.set_normalizer(Normalizer.load(blocks_dir / "stats.json"), 1.0 / params.sim.control_hz)
         module = DynamicsModule(model, curriculum.phases[0].lr, curriculum.phases[0].weight_decay, H)
         recorder = CurveRecorder(f"{name} seed {seed}", progress=progress)
         trainer = make_trainer(curriculum, [recorder, *callbacks, *early_stopping_callbacks(params, curriculum)], ckpt_dir)
