@@ -9,7 +9,9 @@ plots:
         plots/evaluate/lstm.csv: mse_mm2
         plots/evaluate/lstm_c.csv: mse_mm2
         plots/evaluate/lstm_lr_c.csv: mse_mm2
+        plots/evaluate/lstm_dl.csv: mse_mm2
         plots/evaluate/const_velocity.csv: mse_mm2
+        plots/evaluate/damping_law.csv: mse_mm2
       title: Validation MSE of the relative displacements vs horizon (per block)
       x_label: horizon (blocks of 50 ms)
       y_label: MSE (mm^2)
@@ -21,6 +23,7 @@ plots:
         plots/train/lstm.csv: [train_loss, val_loss]
         plots/train/lstm_c.csv: [train_loss, val_loss]
         plots/train/lstm_lr_c.csv: [train_loss, val_loss]
+        plots/train/lstm_dl.csv: [train_loss, val_loss]
       title: Training curves (val_loss at the current curriculum horizon)
       x_label: epoch
       y_label: MSE (normalised)
@@ -39,10 +42,14 @@ stages:
         - pipeline/control/trajectory.py
         - pipeline/data/trial.py
         - pipeline/data/collect.py
+        - pipeline/data/exploration.py
       params:
         - classes.${key}
         - sim
         - collect
+        - mpc.sampling         # exploration trials: f_r drawn inside the MPC's box
+        - mpc.kp_x             # ... with X held by the MPC's set-point stiffness
+        - preprocess.block_size  # ... held per block of M steps
       outs:
         - data/trials/${key}
 
@@ -80,12 +87,33 @@ stages:
         - train
         - preprocess.history_blocks
         - preprocess.block_size
+        - sim.control_hz       # lstm_dl integrates the damping law at the control period
       outs:
         - models/${key}
       plots:
         - plots/train/${key}.csv:   # a stage plot takes one y; both curves: top-level training_curves
             x: epoch
             y: val_loss
+
+  ranking:                   # decision states + simulator costs of the MPC's candidates (shared by evaluate)
+    cmd: python stages/ranking.py
+    deps:
+      - stages/ranking.py
+      - pipeline/evaluation/ranking.py
+      - pipeline/control
+      - pipeline/sim
+      - pipeline/config.py
+      - pipeline/data/trial.py
+      - data/trials
+    params:
+      - evaluate.ranking
+      - mpc
+      - sim
+      - classes
+      - preprocess.block_size
+      - preprocess.history_blocks
+    outs:
+      - data/ranking
 
   evaluate:
     foreach: ${models}
@@ -94,13 +122,18 @@ stages:
       deps:
         - stages/evaluate.py
         - pipeline/evaluation/horizon.py
+        - pipeline/evaluation/ranking.py
+        - pipeline/control/cost.py
+        - pipeline/control/mpc.py
         - pipeline/models
         - pipeline/data/datasets.py
         - pipeline/data/normalise.py
         - data/blocks
+        - data/ranking
         - models/${key}
       params:
         - evaluate
+        - mpc.cost
         - preprocess.history_blocks
         - preprocess.block_size
         - sim.control_hz
@@ -118,11 +151,16 @@ stages:
     deps:
       - stages/evaluate.py
       - pipeline/evaluation/horizon.py
+      - pipeline/evaluation/ranking.py
+      - pipeline/control/cost.py
+      - pipeline/control/mpc.py
       - pipeline/data/datasets.py
       - pipeline/data/normalise.py
       - data/blocks
+      - data/ranking
     params:
       - evaluate
+      - mpc.cost
       - preprocess.history_blocks
       - preprocess.block_size
       - sim.control_hz
@@ -130,6 +168,32 @@ stages:
       - metrics/evaluate/const_velocity.json
     plots:
       - plots/evaluate/const_velocity.csv:
+          x: horizon
+          y: mse_mm2
+
+  evaluate_damping_law:      # the physics prior: u = Ka (f_s - f_r) with the trial's Ka, f_s held
+    cmd: python stages/evaluate.py --baseline damping_law
+    deps:
+      - stages/evaluate.py
+      - pipeline/evaluation/horizon.py
+      - pipeline/evaluation/ranking.py
+      - pipeline/models/damping_law.py
+      - pipeline/control/cost.py
+      - pipeline/control/mpc.py
+      - pipeline/data/datasets.py
+      - pipeline/data/normalise.py
+      - data/blocks
+      - data/ranking
+    params:
+      - evaluate
+      - mpc.cost
+      - preprocess.history_blocks
+      - preprocess.block_size
+      - sim.control_hz
+    metrics:
+      - metrics/evaluate/damping_law.json
+    plots:
+      - plots/evaluate/damping_law.csv:
           x: horizon
           y: mse_mm2
 

@@ -37,6 +37,9 @@ collect:
   train_trials: 34
   val_trials: 15
   gain_mix: {object: 0.4, class: 0.4, general: 0.2}
+  # exploration trials (f_r on Y/Z held per block inside mpc.sampling, X held by mpc.kp_x: the MPC's
+  # regime) added per class and split, as a fraction of its tracking trials (round half up)
+  exploration: {train: 0.5, val: 0.5, test: 0.5}
   general_gains:             # "parameters that could accommodate all the classes"
     kp: [2.0, 2.0, 2.0]
     ka: [0.003, 0.003, 0.003]
@@ -190,6 +193,11 @@ models:                      # one train/evaluate/mpc stage per variant; the pap
     weight_decay: 3.0e-4
     gamma: 0.5
     curriculum: true
+  lstm_dl:                   # beyond the paper: the damping law (Ka identified from the history) + the LSTM as a residual
+    label: LSTM-DL
+    arch: lstm_dl
+    lr: 2.0e-4               # LSTM's row of the paper's table (same schedule: H = 5 throughout)
+    weight_decay: 3.0e-4
 
 train:
   seeds: [0, 1]              # every variant trained and evaluated per seed: tables show mean ± std (default run ~15 min); the MPC uses the first
@@ -199,11 +207,16 @@ train:
   batch_size: 64             # ~2 s per paper-size epoch; larger batches learn less at lr 1e-4 (docs/models.md)
   num_threads: 1
   max_train_samples: 0
+  pairing: paper             # v_b of block b: paper = its own f_r (the paper's); next = f_r of the predicted block (leaks tracking feedback)
+  early_stopping: true       # keep the weights of the best val_loss_h epoch at the final horizon
 
 evaluate:
   max_horizon: 15            # MSE vs horizon on validation, 1..15 blocks (0.75 s), per block
   test_horizon: 5            # test MSE over H = 5 blocks, seen / unseen / total
   batch_size: 256            # windows per inference batch
+  ranking:                   # does the model rank the MPC's candidates as the simulator does? (Spearman)
+    states: 12               # decision states per role, from the test exploration trials (~3 s of simulation each)
+    seed: 0                  # draws the states and their candidates
 
 mpc:
   planner: shooting          # shooting (the paper's) | cem | mppi

@@ -163,6 +163,9 @@ class CollectConfig:
     # expected totals (DESIGN §5); the per-class counts must add up to these
     train_trials: int = _f(34, ge=0)
     val_trials: int = _f(15, ge=0)
+    # exploration trials (f_r held per block in the MPC's box) per split, as a fraction of the
+    # split's tracking trials of each class (round half up; 0 = none), pipeline/data/exploration.py
+    exploration: Dict[str, float] = _f(factory=lambda: {"train": 0.5, "val": 0.5, "test": 0.5}, ge=0)
 
 
 # --------------------------------------------------------------------------- preprocess
@@ -211,7 +214,7 @@ class StageConfig:
 @dataclass
 class ModelConfig:
     label: str = ""  # name in tables and figures (e.g. LSTM-lr-c)
-    arch: str = _f("lstm", choices=("lstm", "rnn"))
+    arch: str = _f("lstm", choices=("lstm", "rnn", "lstm_dl"))  # lstm_dl: damping law + LSTM residual
     lr: float = _f(1e-4, gt=0)
     weight_decay: float = _f(0.0, ge=0)
     gamma: Optional[float] = _f(None, gt=0, le=1)  # LR x gamma at each horizon change
@@ -229,14 +232,29 @@ class TrainConfig:
     batch_size: int = _f(64, ge=1)
     num_threads: int = _f(1, ge=1)
     max_train_samples: int = _f(0, ge=0)  # 0 = all; profiles shrink it
+    # which f_r goes with block k to predict block k+1 (pipeline/models/base.py): paper = f_r_k
+    # (the paper's v_b); next = f_r_{k+1} (leaks the tracking controller's feedback)
+    pairing: str = _f("paper", choices=("paper", "next"))
+    # keep the weights of the epoch with the lowest val_loss_h among those at the final horizon
+    early_stopping: bool = True
 
 
 # --------------------------------------------------------------------------- evaluate
+@dataclass
+class RankingConfig:
+    """The ranking metric (pipeline/evaluation/ranking.py): decision states of the test
+    exploration trials where model and simulator price the same candidates."""
+
+    states: int = _f(12, ge=1)  # decision states per role (seen / unseen)
+    seed: int = _f(0, ge=0)  # draws the states and their candidates
+
+
 @dataclass
 class EvaluateConfig:
     max_horizon: int = _f(15, ge=1)  # blocks of the MSE-vs-horizon curve (validation split)
     test_horizon: int = _f(5, ge=1)  # H of the test-split MSE (seen / unseen / total)
     batch_size: int = _f(256, ge=1)  # windows per inference batch
+    ranking: RankingConfig = field(default_factory=RankingConfig)
 
 
 # --------------------------------------------------------------------------- report
@@ -406,6 +424,8 @@ def _check_rules(p: Params) -> None:
         raise ParamsError("collect.gain_mix: needs exactly the keys object, class, general")
     if any(v < 0 for v in mix.values()) or abs(sum(mix.values()) - 1.0) > 1e-6:
         raise ParamsError(f"collect.gain_mix: fractions must be >= 0 and add up to 1, got {dict(mix)}")
+    if not set(p.collect.exploration) <= {"train", "val", "test"}:
+        raise ParamsError(f"collect.exploration: keys must be train, val, test; got {sorted(p.collect.exploration)}")
     if not p.models:
         raise ParamsError("models: no model variant is configured")
     for name, m in p.models.items():

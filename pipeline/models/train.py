@@ -35,6 +35,8 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from pipeline.atomic import atomic_write_text
 from pipeline.config import Params, to_dict
 from pipeline.data.datasets import BlockWindows, window_loader
+from pipeline.data.normalise import Normalizer
+from pipeline.models.early_stopping import early_stopping_callbacks
 from pipeline.models.curriculum import Curriculum, phases_for
 from pipeline.models.io import save_model
 from pipeline.models.module import DynamicsModule
@@ -190,10 +192,12 @@ def train_variant(
     start = time.perf_counter()
     with quiet_lightning():
         pl.seed_everything(seed, workers=True, verbose=False)
-        model = build_model(cfg.arch, train_set.block_size)
+        model = build_model(cfg.arch, train_set.block_size, pairing="paper" if cfg.arch == "lstm_dl" else tc.pairing)
+        if hasattr(model, "set_normalizer"):  # structured variants compute their prior in physical units
+            model.set_normalizer(Normalizer.load(blocks_dir / "stats.json"), 1.0 / params.sim.control_hz)
         module = DynamicsModule(model, curriculum.phases[0].lr, curriculum.phases[0].weight_decay, H)
         recorder = CurveRecorder(f"{name} seed {seed}", progress=progress)
-        trainer = make_trainer(curriculum, [recorder, *callbacks], ckpt_dir)
+        trainer = make_trainer(curriculum, [recorder, *callbacks, *early_stopping_callbacks(params, curriculum)], ckpt_dir)
         trainer.fit(
             module,
             train_dataloaders=window_loader(train_set, tc.batch_size, shuffle_seed=seed),
