@@ -8,6 +8,7 @@ never filled in):
 * ``metrics/embedding.json`` + ``plots/embedding.png`` (Fig. 2);
 * ``metrics/mpc/<name>.json`` + ``plots/mpc/<name>/trajectories.csv`` for every model and the
   ``tracking`` baseline (Table I, Fig. 4);
+* ``metrics/mpc/push.json``: the constant-push ladder (stage ``mpc_push``), next to Table I;
 * ``data/blocks/meta.json`` (data sizes).
 
 Outputs: ``reports/report.md``, ``reports/mse_vs_horizon.png``, ``reports/embedding.png``,
