@@ -30,7 +30,7 @@ from typing import Callable, List, Optional
 import numpy as np
 
 from pipeline.config import Params, to_dict
-from pipeline.control.damping import damping_command, reference_force
+from pipeline.control.damping import reference_force
 from pipeline.data.trial import Trial
 
 STYLES = ("push", "saw", "random")
@@ -108,7 +108,7 @@ def run_exploration_trial(
     set-point stiffness on X), ``outcome``, ``time_to_board_s`` and the summary figures.
     """
     from pipeline.sim.env import CuttingEnv
-    from pipeline.sim.tracking import RATIO_WINDOW, trial_summary
+    from pipeline.sim.tracking import run_reference_loop, trial_summary
 
     cls = params.classes[class_name]
     M = params.preprocess.block_size
@@ -123,31 +123,14 @@ def run_exploration_trial(
         ka3 = np.full(3, float(ka))
         kp = np.array([params.mpc.kp_x, 0.0, 0.0])
         p_x0 = float(obs.p[0])
-        t = np.empty(n_max)
-        P, F, FR, PD = (np.empty((n_max, 3)) for _ in range(4))
-        ratios = [0.0] * RATIO_WINDOW
-        ratio_sum = max_sum = 0.0
-        n = 0
-        while True:
+
+        def reference(obs, n: int) -> tuple:
             p = np.asarray(obs.p, dtype=float)
             f_r = reference_force(p, np.array([p_x0, p[1], p[2]]), np.zeros(3), kp, ka3)
             f_r[1:] = forces[n // M]
-            t[n], P[n], F[n], FR[n], PD[n] = obs.t, p, obs.f_s, f_r, (p_x0, np.nan, np.nan)
-            n += 1
-            if on_step is not None:
-                on_step(obs)
-            if obs.done:
-                break
-            obs = env.step(damping_command(obs.f_s, f_r, ka3))
-            ratio_sum += obs.torque_ratio - ratios[n % RATIO_WINDOW]
-            ratios[n % RATIO_WINDOW] = obs.torque_ratio
-            max_sum = max(max_sum, ratio_sum)
-        outcome = obs.outcome or "timeout"
-        t, P, F, FR, PD = t[:n], P[:n], F[:n], FR[:n], PD[:n]
-        bad = ~(np.isfinite(P).all(1) & np.isfinite(F).all(1) & np.isfinite(FR).all(1))
-        if bad.any():  # keep the finite steps before a non-finite state (as tracking trials)
-            k = int(np.argmax(bad))
-            t, P, F, FR, PD = t[:k], P[:k], F[:k], FR[:k], PD[:k]
+            return f_r, (p_x0, np.nan, np.nan)
+
+        t, P, F, FR, PD, outcome, max_ratio = run_reference_loop(env, obs, reference, ka3, n_max, on_step)
         gains = {"kp": kp.tolist(), "ka": ka3.tolist()}
         meta = {
             "class": class_name,
@@ -157,7 +140,7 @@ def run_exploration_trial(
             "size": {k: float(v) for k, v in size.items()},
             "seed": int(seed),
             "outcome": outcome,
-            "max_torque_ratio": float(max_sum / RATIO_WINDOW),
+            "max_torque_ratio": max_ratio,
             "source": "sim",
             "sampling": to_dict(s),
             **trial_summary(t, P, F, outcome, env.object_top_z),

@@ -20,7 +20,7 @@ from pipeline.data.trial import Trial
 from pipeline.sim.env import CuttingEnv, Observation
 from pipeline.sim.objects import sample_size
 
-__all__ = ["run_tracking_trial", "sample_size", "trial_summary"]
+__all__ = ["run_reference_loop", "run_tracking_trial", "sample_size", "trial_summary"]
 
 RATIO_WINDOW = 10  # control steps (50 ms) averaged in ``max_torque_ratio``
 
@@ -40,6 +40,50 @@ def trial_summary(t: np.ndarray, p: np.ndarray, f_s: np.ndarray, outcome: str, t
         "peak_force_z_n": float(np.max(np.abs(f_s[:, 2]))) if len(f_s) else 0.0,
         "mean_descent_mm_s": descent,
     }
+
+
+def run_reference_loop(
+    env: CuttingEnv,
+    obs: Observation,
+    reference: Callable[[Observation, int], tuple],
+    ka: np.ndarray,
+    n_max: int,
+    on_step: Optional[Callable[[Observation], None]] = None,
+) -> tuple:
+    """The damping controller's control loop, shared by tracking and exploration trials.
+
+    From ``obs`` (just after ``env.reset``), every step ``n``: ``f_r, p_d = reference(obs, n)``,
+    record ``t, p, f_s, f_r, p_d``, command ``u = Ka (f_s - f_r)``, until the env ends the
+    trial (board, torque stop, timeout).  Returns ``(t, p, f_s, f_r, p_d, outcome,
+    max_torque_ratio)``: arrays cut to the finite steps before a non-finite state (so the
+    recorded trial is clean data and the outcome says what happened), and the largest
+    50 ms running mean of the torque ratio (the one-step spikes of a velocity jump are not a load).
+    """
+    t = np.empty(n_max)
+    P, F, FR, PD = (np.empty((n_max, 3)) for _ in range(4))
+    ratios = [0.0] * RATIO_WINDOW
+    ratio_sum = max_sum = 0.0
+    n = 0
+    while True:
+        f_r, PD[n] = reference(obs, n)
+        t[n], P[n], F[n], FR[n] = obs.t, obs.p, obs.f_s, f_r
+        n += 1
+        if on_step is not None:
+            on_step(obs)
+        if obs.done:
+            break
+        obs = env.step(damping_command(obs.f_s, f_r, ka))
+        ratio_sum += obs.torque_ratio - ratios[n % RATIO_WINDOW]
+        ratios[n % RATIO_WINDOW] = obs.torque_ratio
+        if ratio_sum > max_sum:
+            max_sum = ratio_sum
+    outcome = obs.outcome or "timeout"
+    t, P, F, FR, PD = t[:n], P[:n], F[:n], FR[:n], PD[:n]
+    bad = ~(np.isfinite(P).all(1) & np.isfinite(F).all(1) & np.isfinite(FR).all(1))
+    if bad.any():
+        k = int(np.argmax(bad))
+        t, P, F, FR, PD = t[:k], P[:k], F[:k], FR[:k], PD[:k]
+    return t, P, F, FR, PD, outcome, float(max_sum / RATIO_WINDOW)
 
 
 def run_tracking_trial(
@@ -71,36 +115,14 @@ def run_tracking_trial(
         traj = SawingTrajectory.from_gains(gains, obs.p, env.object_center_y, saw=saw)
         kp = np.asarray(gains.kp, dtype=float)
         ka = np.asarray(gains.ka, dtype=float)
-        n_max = int(round(env.timeout_s * params.sim.control_hz)) + 2
-        t = np.empty(n_max)
-        P, F, FR, PD = (np.empty((n_max, 3)) for _ in range(4))
-        ratios = [0.0] * RATIO_WINDOW
-        ratio_sum = max_sum = 0.0
-        n = 0
-        while True:
+
+        def reference(obs: Observation, n: int) -> tuple:
             x_d, y_d, z_d, dx_d, dy_d, dz_d = traj.at(obs.t)
-            PD[n] = (x_d, y_d, z_d)
-            f_r = reference_force(obs.p, PD[n], (dx_d, dy_d, dz_d), kp, ka)
-            t[n], P[n], F[n], FR[n] = obs.t, obs.p, obs.f_s, f_r
-            n += 1
-            if on_step is not None:
-                on_step(obs)
-            if obs.done:
-                break
-            obs = env.step(damping_command(obs.f_s, f_r, ka))
-            # A 50 ms running mean: the one-step spikes of a velocity jump are not a load.
-            ratio_sum += obs.torque_ratio - ratios[n % RATIO_WINDOW]
-            ratios[n % RATIO_WINDOW] = obs.torque_ratio
-            if ratio_sum > max_sum:
-                max_sum = ratio_sum
-        outcome = obs.outcome or "timeout"
-        t, P, F, FR, PD = t[:n], P[:n], F[:n], FR[:n], PD[:n]
-        # A non-finite state ends the trial: keep only the finite steps before it, so
-        # the recorded trial is clean data and the outcome says what happened.
-        bad = ~(np.isfinite(P).all(1) & np.isfinite(F).all(1) & np.isfinite(FR).all(1))
-        if bad.any():
-            k = int(np.argmax(bad))
-            t, P, F, FR, PD = t[:k], P[:k], F[:k], FR[:k], PD[:k]
+            p_d = np.array([x_d, y_d, z_d])
+            return reference_force(obs.p, p_d, (dx_d, dy_d, dz_d), kp, ka), p_d
+
+        t, P, F, FR, PD, outcome, max_ratio = run_reference_loop(
+            env, obs, reference, ka, int(round(env.timeout_s * params.sim.control_hz)) + 2, on_step)
         meta = {
             "class": class_name,
             "gains": to_dict(gains),
@@ -108,7 +130,7 @@ def run_tracking_trial(
             "seed": int(seed),
             "saw": bool(saw),
             "outcome": outcome,
-            "max_torque_ratio": float(max_sum / RATIO_WINDOW),
+            "max_torque_ratio": max_ratio,
             "source": "sim",
             **trial_summary(t, P, F, outcome, env.object_top_z),
         }
