@@ -36,7 +36,7 @@ collect:
   gain_mix: {object: 0.4, class: 0.4, general: 0.2}
   # exploration trials (f_r on Y/Z held per block inside mpc.sampling, X held by mpc.kp_x: the MPC's
   # regime) added per class and split, as a fraction of its tracking trials (round half up)
-  exploration: {train: 0.5, val: 0.5, test: 0.5}
+  exploration: {train: 2.0, val: 2.0, test: 1.0}   # short trials (the knife moves fast): 2 per tracking trial ~ 25 % of the train blocks
   general_gains:             # "parameters that could accommodate all the classes"
     kp: [2.0, 2.0, 2.0]
     ka: [0.003, 0.003, 0.003]
@@ -202,7 +202,7 @@ evaluate:
   test_horizon: 5            # test MSE over H = 5 blocks, seen / unseen / total
   batch_size: 256            # windows per inference batch
   ranking:                   # does the model rank the MPC's candidates as the simulator does? (Spearman)
-    states: 12               # decision states per role, from the test exploration trials (~3 s of simulation each)
+    states: 12               # decision states per role, from the test exploration trials (~4 s of simulation each, once per run)
     seed: 0                  # draws the states and their candidates
 
 mpc:

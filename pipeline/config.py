@@ -162,7 +162,7 @@ class CollectConfig:
     val_trials: int = _f(15, ge=0)
     # exploration trials (f_r held per block in the MPC's box) per split, as a fraction of the
     # split's tracking trials of each class (round half up; 0 = none), pipeline/data/exploration.py
-    exploration: Dict[str, float] = _f(factory=lambda: {"train": 0.5, "val": 0.5, "test": 0.5}, ge=0)
+    exploration: Dict[str, float] = _f(factory=lambda: {"train": 2.0, "val": 2.0, "test": 1.0}, ge=0)
 
 
 # --------------------------------------------------------------------------- preprocess
