@@ -143,6 +143,7 @@ stages:
         - pipeline/sim
         - pipeline/models
         - pipeline/evaluation/closed_loop.py
+        - pipeline/evaluation/sawing.py
         - pipeline/config.py
         - pipeline/data/blocks.py
         - pipeline/data/normalise.py
@@ -156,6 +157,7 @@ stages:
         - preprocess.history_blocks
         - preprocess.block_size
         - train.num_threads
+        - train.seeds
       metrics:
         - metrics/mpc/${key}.json
       outs:
@@ -168,6 +170,7 @@ stages:
       - pipeline/control
       - pipeline/sim
       - pipeline/evaluation/closed_loop.py
+      - pipeline/evaluation/sawing.py
       - pipeline/config.py
       - pipeline/data/collect.py
       - pipeline/data/trial.py
@@ -181,6 +184,33 @@ stages:
       - metrics/mpc/tracking.json
     outs:
       - plots/mpc/tracking
+
+  mpc_damping_law:
+    cmd: python stages/mpc.py --baseline damping_law
+    deps:
+      - stages/mpc.py
+      - pipeline/control
+      - pipeline/sim
+      - pipeline/models/damping_law.py
+      - pipeline/models/rollout.py
+      - pipeline/evaluation/closed_loop.py
+      - pipeline/evaluation/sawing.py
+      - pipeline/config.py
+      - pipeline/data/blocks.py
+      - pipeline/data/normalise.py
+      - pipeline/data/collect.py
+      - data/blocks/stats.json
+    params:
+      - mpc
+      - sim
+      - classes
+      - preprocess.history_blocks
+      - preprocess.block_size
+      - train.num_threads
+    metrics:
+      - metrics/mpc/damping_law.json
+    outs:
+      - plots/mpc/damping_law
 
   report:
     cmd: python stages/report.py

@@ -207,8 +207,10 @@ mpc:
   mppi_lambda: 0.01           # MPPI temperature, in cost units
   oracle: false
   baseline_tracking: true
+  saw_hysteresis: 0.003      # m: a p_y reversal in contact counts after moving back this far (saw_reversals)
   cost:                      # SI units (m, N); scales explained in docs/mpc.md
     c_cut: 1.0e3
+    c_cut_linear: 30.0       # per m: linear in the height above the board, its gradient does not vanish there
     c_saw: 1.0e4
     c_v: 1.0e-7
     d: 0.02
@@ -219,6 +221,9 @@ mpc:
     warm_start: true
     noise_std: [5.0, 5.0]
     per_block: false         # false: each candidate holds one f_r over the horizon (the paper's 25 inputs)
+    strokes: 0               # of the K candidates, this many are sawing strokes (f_y reverses once)
 
 report:
   sawing_classes: [cake, eggplant]   # Fig. 4: a soft and a stiff class
+  stiff_classes: [pepper, eggplant, potato, lemon]   # closed-loop targets: sawing must pay here
+  soft_classes: [cake, banana, cheese]               # ... and not here

@@ -241,6 +241,9 @@ class EvaluateConfig:
 class ReportConfig:
     # the paper's Fig. 4: sawing trajectories on a soft and a stiff class (names in classes)
     sawing_classes: List[str] = _f(factory=lambda: ["cake", "eggplant"])
+    # the closed-loop targets: sawing must pay on the stiff classes, pushing on the soft ones
+    stiff_classes: List[str] = _f(factory=lambda: ["pepper", "eggplant", "potato", "lemon"])
+    soft_classes: List[str] = _f(factory=lambda: ["cake", "banana", "cheese"])
 
 
 # --------------------------------------------------------------------------- mpc
@@ -254,6 +257,7 @@ class CostConfig:
     """
 
     c_cut: float = _f(1.0e3, ge=0)
+    c_cut_linear: float = _f(30.0, ge=0)  # per m: the cut term's gradient near the board
     c_saw: float = _f(1.0e4, ge=0)
     c_v: float = _f(1.0e-7, ge=0)
     d: float = _f(0.02, gt=0)  # sawing half-range around the centre (m) ...
@@ -269,6 +273,7 @@ class SamplingConfig:
     warm_start: bool = True  # include the shifted previous best plan as a candidate
     noise_std: List[float] = _f(factory=lambda: [5.0, 5.0], len=2, ge=0)  # for cem/mppi
     per_block: bool = False  # False: a candidate holds one f_r over the horizon; True: one per block
+    strokes: int = _f(0, ge=0)  # candidates replaced by alternating-sign f_y sequences (one reversal)
 
 
 @dataclass
@@ -287,6 +292,7 @@ class MpcConfig:
     mppi_lambda: float = _f(0.01, gt=0)  # MPPI temperature, in cost units
     oracle: bool = False  # also run the simulator-scored planner (upper bound)
     baseline_tracking: bool = True  # also run the tracking controller with general gains
+    saw_hysteresis: float = _f(0.003, gt=0)  # m: a p_y reversal counts after moving this far back
     cost: CostConfig = field(default_factory=CostConfig)
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
 
@@ -414,6 +420,16 @@ def _check_rules(p: Params) -> None:
             raise ParamsError(f"mpc.sampling.{key}: min {lo} must be below max {hi}")
     if p.mpc.cost.eps >= p.mpc.cost.d:
         raise ParamsError(f"mpc.cost.eps: {p.mpc.cost.eps} must be below mpc.cost.d ({p.mpc.cost.d}), the free sawing band is d - eps")
+    for key in ("stiff_classes", "soft_classes"):
+        for c in getattr(p.report, key):
+            if c not in p.classes:
+                raise ParamsError(f"report.{key}: '{c}' is not a key of classes")
+    both = set(p.report.stiff_classes) & set(p.report.soft_classes)
+    if both:
+        raise ParamsError(f"report.soft_classes: {sorted(both)[0]} is also in report.stiff_classes")
+    if p.mpc.sampling.strokes > p.mpc.n_candidates - 1:
+        raise ParamsError(f"mpc.sampling.strokes: {p.mpc.sampling.strokes} leaves no uniform candidate "
+                          f"(mpc.n_candidates = {p.mpc.n_candidates})")
     if p.mpc.cem_elite > p.mpc.n_candidates:
         raise ParamsError(f"mpc.cem_elite: {p.mpc.cem_elite} exceeds mpc.n_candidates ({p.mpc.n_candidates})")
 

@@ -3,6 +3,9 @@
     python stages/mpc.py NAME                    # MPC with models/NAME
     python stages/mpc.py --baseline tracking     # the tracking controller, collect.general_gains
     python stages/mpc.py --baseline oracle       # the planner scored by the simulator (slow)
+    python stages/mpc.py --baseline damping_law  # the MPC with the damping-law model (no learning)
+
+A model variant runs once per seed of train.seeds (models/NAME/seed<s>): mean ± std over seeds.
 
 Writes metrics/mpc/<name>.json and plots/mpc/<name>/ (trajectories.csv, trials.json).
 """
@@ -20,7 +23,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("name", nargs="?", help="model variant (a key of params.models)")
-    group.add_argument("--baseline", choices=("tracking", "oracle"), help="run a baseline controller instead")
+    group.add_argument("--baseline", choices=("tracking", "oracle", "damping_law"), help="run a baseline controller instead")
     args = parser.parse_args()
     params = load_params()
     if args.name is not None and args.name not in params.models:

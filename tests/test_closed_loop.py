@@ -24,19 +24,19 @@ def params():
     return load_params(PROJECT_ROOT, profiles=["test"])
 
 
-def _result(cls, trial, outcome, cost, ttc, saw, n=20):
+def _result(cls, trial, outcome, cost, ttc, saw, n=20, reversals=0, travel=None):
     t = np.arange(n) * 0.005
     return TrialResult(
         class_name=cls, role="seen", trial=trial, seed=trial, size={}, controller="mpc", outcome=outcome,
         time_s=float(t[-1]), time_to_cut_s=ttc, mean_cost=cost, saw_amplitude_mm=saw, n_decisions=2,
-        decision_ms_median=1.0, wall_s=0.1, t=t, p_y=np.sin(t), p_z=0.05 - t, f_r_y=np.ones(n), f_r_z=2 * np.ones(n),
+        decision_ms_median=1.0, wall_s=0.1, saw_reversals=reversals, lateral_travel_per_mm=travel, t=t, p_y=np.sin(t), p_z=0.05 - t, f_r_y=np.ones(n), f_r_z=2 * np.ones(n),
     )
 
 
 def test_summarize_averages_successes_and_counts_failures():
     results = [
-        _result("cake", 0, "success", 2.0, 10.0, 1.0),
-        _result("cake", 1, "timeout", 99.0, None, 3.0),
+        _result("cake", 0, "success", 2.0, 10.0, 1.0, reversals=2, travel=1.5),
+        _result("cake", 1, "timeout", 99.0, None, 3.0, reversals=5),
         _result("eggplant", 0, "success", 4.0, 20.0, 5.0),
         _result("eggplant", 1, "torque_limit", 50.0, None, 7.0),
     ]
@@ -45,7 +45,8 @@ def test_summarize_averages_successes_and_counts_failures():
     for group in (m["overall"], *m["classes"].values()):
         assert set(group) == set(METRIC_KEYS)
     assert m["classes"]["cake"] == {"success_rate": 0.5, "mean_cost": 2.0, "time_to_cut_s": 10.0,
-                                    "saw_amplitude_mm": 2.0, "trials": 2}
+                                    "saw_amplitude_mm": 2.0, "saw_reversals": 3.5,
+                                    "lateral_travel_per_mm": 1.5, "trials": 2}
     assert m["overall"]["success_rate"] == 0.5 and m["overall"]["trials"] == 4
     assert m["overall"]["mean_cost"] == pytest.approx(3.0)
     assert m["overall"]["time_to_cut_s"] == pytest.approx(15.0)

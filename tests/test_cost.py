@@ -22,13 +22,13 @@ def test_absolute_positions_inverts_the_block_transform():
 
 
 def test_cost_matches_a_hand_computation():
-    cfg = CostConfig(c_cut=2.0, c_saw=3.0, c_v=0.5, d=0.02, eps=0.005)
+    cfg = CostConfig(c_cut=2.0, c_cut_linear=7.0, c_saw=3.0, c_v=0.5, d=0.02, eps=0.005)
     # K=1, H=2, M=2; table at z=0.1, sawing centre y=0
     p = torch.tensor([[[[0.0, 0.010, 0.13], [0.0, 0.020, 0.12]],
                        [[0.0, -0.030, 0.11], [0.0, 0.000, 0.10]]]], dtype=torch.float64)
     f = torch.tensor([[[1.0, 2.0], [0.0, 3.0]]], dtype=torch.float64)
     terms = cost_terms(p, f, p_table=0.1, p_center=0.0, cfg=cfg)
-    cut = 2.0 * ((0.03**2 + 0.02**2) / 2 + (0.01**2 + 0.0) / 2)
+    cut = 2.0 * ((0.03**2 + 0.02**2) / 2 + (0.01**2 + 0.0) / 2) + 7.0 * ((0.03 + 0.02) / 2 + (0.01 + 0.0) / 2)
     # band: |y| < d - eps = 0.015 is free; 0.02 -> 0.005 beyond, 0.03 -> 0.015 beyond
     saw = 3.0 * ((0.0 + 0.005**2) / 2 + (0.015**2 + 0.0) / 2)
     effort = 0.5 * (1 + 4 + 0 + 9)
@@ -70,6 +70,20 @@ def test_lower_is_closer_to_the_board():
     p[1, ..., 2] = 0.01
     c = cutting_cost(p, torch.zeros(2, 3, 2), 0.0, 0.0, cfg)
     assert float(c[1]) < float(c[0])
+
+
+def test_the_cut_gradient_does_not_vanish_at_the_board():
+    cfg = CostConfig(c_cut=1e3, c_cut_linear=30.0, c_saw=0.0, c_v=0.0)
+    z = torch.tensor([0.0005, 0.03], dtype=torch.float64, requires_grad=True)  # 0.5 mm and 3 cm up
+    p = torch.zeros(2, 1, 1, 3, dtype=torch.float64)
+    p = p + torch.stack([torch.zeros(2), torch.zeros(2), z], dim=-1).reshape(2, 1, 1, 3)
+    cutting_cost(p, torch.zeros(2, 1, 2, dtype=torch.float64), 0.0, 0.0, cfg).sum().backward()
+    near, far = z.grad.tolist()
+    assert near == pytest.approx(30.0 + 2e3 * 0.0005) and far == pytest.approx(30.0 + 2e3 * 0.03)
+    assert near > 0.3 * far  # the quadratic alone: 1.7 %
+    quadratic = CostConfig(c_cut=1e3, c_cut_linear=0.0, c_saw=0.0, c_v=0.0)
+    paper = cutting_cost(p.detach(), torch.zeros(2, 1, 2, dtype=torch.float64), 0.0, 0.0, quadratic)
+    assert paper.tolist() == pytest.approx([1e3 * 0.0005**2, 1e3 * 0.03**2])
 
 
 def test_bad_shapes_are_refused():

@@ -3,7 +3,7 @@ the closed-loop report's mean cost.
 
 For a horizon of ``H`` blocks of ``M`` steps, per candidate::
 
-    C = c_cut Σ_k max(0, p^z_k - p_table)^2
+    C = c_cut Σ_k max(0, p^z_k - p_table)^2 + c_cut_linear Σ_k max(0, p^z_k - p_table)
       + c_saw Σ_k max(0, |p^y_k - p_center| - d + ε)^2
       + c_v   Σ_k ||v_k||^2
 
@@ -18,6 +18,10 @@ on every physically possible trajectory this is the paper's ``(p^z - p_table)^2`
 differs only on predictions that pass through the board, which an imperfect model makes
 near the end of a cut and which the two-sided term would punish by braking short of the
 board (measured on a test double: the two-sided term stalled 0.3 mm above the board).
+The squared term's gradient vanishes at the board, so near the end of a cut a millimetre
+of descent is worth almost nothing against any effort; the linear term ``c_cut_linear``
+(per metre) keeps the value of a millimetre the same at every height (``c_cut_linear =
+0`` gives the paper's cost).
 
 The sawing term is zero while the knife stays inside ``|p_y - p_center| < d - ε`` and
 quadratic beyond: it does not ask for sawing, it bounds it, so the planner saws only when
@@ -63,7 +67,7 @@ def cost_terms(
         f_r: ``K x H x 2`` reference force (Y, Z) per block (N), the decision ``v``.
         p_table: height of the board surface (m), the cut term's target.
         p_center: the sawing centre on Y (m).
-        cfg: weights ``c_cut, c_saw, c_v`` and the sawing band ``d, eps``.
+        cfg: weights ``c_cut, c_cut_linear, c_saw, c_v`` and the sawing band ``d, eps``.
 
     Returns:
         ``{"cut": K, "saw": K, "effort": K}``.
@@ -74,11 +78,12 @@ def cost_terms(
         raise ValueError(
             f"cost: f_r must be K x H x 2 matching positions {tuple(p.shape[:2])}, got {tuple(f_r.shape)}"
         )
-    cut = torch.clamp(p[..., 2] - p_table, min=0.0).square().mean(dim=2).sum(dim=1)
+    height = torch.clamp(p[..., 2] - p_table, min=0.0)  # K x H x M
+    cut = cfg.c_cut * height.square().mean(dim=2).sum(dim=1) + cfg.c_cut_linear * height.mean(dim=2).sum(dim=1)
     excess = torch.clamp((p[..., 1] - p_center).abs() - cfg.d + cfg.eps, min=0.0)
     saw = excess.square().mean(dim=2).sum(dim=1)
     effort = f_r.square().sum(dim=(1, 2))
-    return {"cut": cfg.c_cut * cut, "saw": cfg.c_saw * saw, "effort": cfg.c_v * effort}
+    return {"cut": cut, "saw": cfg.c_saw * saw, "effort": cfg.c_v * effort}
 
 
 def cutting_cost(

@@ -25,7 +25,7 @@ normalised future-force tensor ``K x H x M x 3`` is preallocated and filled in p
 from __future__ import annotations
 
 import time
-from typing import List, Optional
+from typing import Callable, List, Optional
 
 import numpy as np
 import torch
@@ -41,19 +41,29 @@ from pipeline.models.rollout import rollout
 
 _DP, _FR = FEATURES["dp"], FEATURES["f_r"]
 
+# rollout's signature without the model: (1 x L x M x 9 history, K x H x M x 3 future f_r),
+# both normalised -> K x H x M x 3 normalised predicted displacements
+Predictor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
 
 class ModelScorer:
-    """Scores candidates ``K x H x 2`` with the learned model: rollout + cost -> ``K``.
+    """Scores candidates ``K x H x 2`` with a dynamics model: prediction + cost -> ``K``.
 
-    Holds everything that stays fixed during a trial (model, normalisation as tensors,
-    cost settings) and, per decision, the normalised history and the last position.
+    The prediction is the learned ``model``'s :func:`rollout`, or any ``predictor`` with
+    rollout's signature (:data:`Predictor`, e.g. the damping-law model).  Holds everything
+    that stays fixed during a trial (model, normalisation as tensors, cost settings) and,
+    per decision, the normalised history and the last position.
     """
 
-    def __init__(self, model: BlockDynamics, normalizer: Normalizer, params: Params) -> None:
+    def __init__(self, model: Optional[BlockDynamics], normalizer: Normalizer, params: Params,
+                 predictor: Optional[Predictor] = None) -> None:
+        if (model is None) == (predictor is None):
+            raise ValueError("ModelScorer: give exactly one of a model and a predictor")
         self.model = model
+        self.predict: Predictor = predictor if predictor is not None else self._rollout
         self.cost_cfg = params.mpc.cost
         self.M = params.preprocess.block_size
-        if model.block_size != self.M:
+        if model is not None and model.block_size != self.M:
             raise ValueError(
                 f"preprocess.block_size: {self.M} differs from the model's block size {model.block_size}"
             )
@@ -78,6 +88,9 @@ class ModelScorer:
         self.p_last = torch.as_tensor(np.asarray(p_last, dtype=np.float64), dtype=torch.float64)
         self.f_r_x = float(f_r_x)
 
+    def _rollout(self, history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
+        return rollout(self.model, history, future_f_r)
+
     def future_forces(self, candidates: torch.Tensor) -> torch.Tensor:
         """``K x H x 2`` candidates (N) -> ``K x H x M x 3`` normalised reference forces."""
         K, H, _ = candidates.shape
@@ -91,7 +104,7 @@ class ModelScorer:
     def __call__(self, candidates: torch.Tensor) -> torch.Tensor:
         """``K x H x 2`` candidate forces (N) -> ``K`` costs."""
         with torch.inference_mode():
-            dp = rollout(self.model, self.history, self.future_forces(candidates))  # K x H x M x 3
+            dp = self.predict(self.history, self.future_forces(candidates))  # K x H x M x 3
             dp = dp * self.dp_std + self.dp_mean  # metres
             p = absolute_positions(dp, torch.zeros(3))  # relative to p_last
             origin = self.p_last
@@ -242,13 +255,15 @@ def build_controller(
     seed: int,
     max_steps: int,
     planner_kind: Optional[str] = None,
+    predictor: Optional[Predictor] = None,
 ) -> MpcController:
-    """An :class:`MpcController` with the configured planner; ``model=None`` for the oracle."""
+    """An :class:`MpcController` with the configured planner, scored by ``model``'s rollout or
+    by ``predictor`` (rollout's signature); neither for the oracle."""
     kind = planner_kind or params.mpc.planner
     planner = make_planner(params.mpc, seed=seed, kind=kind)
     scorer = None
     if kind != "oracle":
-        if model is None or normalizer is None:
+        if (model is None and predictor is None) or normalizer is None:
             raise ValueError(f"mpc.planner: '{kind}' needs a model and data/blocks/stats.json")
-        scorer = ModelScorer(model, normalizer, params)
+        scorer = ModelScorer(model, normalizer, params, predictor=predictor)
     return MpcController(params, planner, scorer, max_steps)

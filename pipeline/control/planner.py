@@ -14,7 +14,10 @@ Candidates (documented in ``docs/mpc.md``):
   held over the whole horizon (``per_block: false``, the paper's "25 potential inputs"),
   or drawn independently per block (``per_block: true``).  With ``warm_start`` candidate 0
   is the previous best plan shifted by one block (its last block repeated), so a good plan
-  is never lost.
+  is never lost.  ``sampling.strokes`` of the uniform candidates (the last ones) are
+  replaced by sawing strokes: ``f_y = ±a`` reversing its sign once, at a random block
+  ``1..H-1``, ``a`` uniform in the upper half of the ``fy`` range, ``f_z`` uniform and held.
+  The model still decides: a stroke is chosen only when its predicted cost is lowest.
 - ``cem``: ``cem_iterations`` rounds of ``K`` Gaussian samples (the noise, like the
   uniform draw, held over the horizon or per block) around a mean (the shifted
   previous plan, or the box centre), std ``noise_std`` at first and then the elite's
@@ -69,6 +72,7 @@ class Planner:
         self.noise_std = torch.tensor(s.noise_std, dtype=torch.float32)  # 2
         self.warm_start = s.warm_start
         self.draw_h = self.H if s.per_block else 1  # blocks drawn independently per candidate
+        self.strokes = min(s.strokes, self.K)
         self.generator = torch.Generator().manual_seed(int(seed))
         self._draw = torch.empty(self.K, self.draw_h, 2)
         self._buffer = torch.empty(self.K, self.H, 2)  # preallocated candidates
@@ -96,6 +100,24 @@ class Planner:
         torch.rand(self.K, self.draw_h, 2, generator=self.generator, out=self._draw)
         return self._buffer.copy_(self._draw.expand(self.K, self.H, 2)).mul_(self.hi - self.lo).add_(self.lo)
 
+    def with_strokes(self, candidates: torch.Tensor) -> torch.Tensor:
+        """Replace the last ``sampling.strokes`` of ``K x H x 2`` candidates by sawing strokes
+        (one reversal of ``f_y`` at a random block; see the module docstring), in place."""
+        n = self.strokes
+        if n == 0:
+            return candidates
+        g = self.generator
+        top = float(torch.maximum(self.lo[0].abs(), self.hi[0].abs()))
+        amp = top * (0.5 + 0.5 * torch.rand(n, generator=g))  # n
+        sign = torch.where(torch.rand(n, generator=g) < 0.5, -1.0, 1.0)  # n
+        switch = torch.randint(1, max(self.H, 2), (n,), generator=g)  # n: first block of the other sign
+        blocks = torch.arange(self.H).unsqueeze(0)  # 1 x H
+        f_y = (sign * amp).unsqueeze(1) * torch.where(blocks < switch.unsqueeze(1), 1.0, -1.0)  # n x H
+        f_z = self.lo[1] + (self.hi[1] - self.lo[1]) * torch.rand(n, 1, generator=g)  # n x 1
+        strokes = torch.stack([f_y, f_z.expand(n, self.H)], dim=-1)  # n x H x 2
+        candidates[self.K - n:] = torch.maximum(torch.minimum(strokes, self.hi), self.lo)
+        return candidates
+
     def gaussian(self, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
         """``K x H x 2`` samples ``mean + std * N(0, 1)`` clipped to the box."""
         torch.randn(self.K, self.draw_h, 2, generator=self.generator, out=self._draw)
@@ -108,7 +130,7 @@ class Planner:
 
     def plan(self, score: ScoreFn) -> Plan:
         """Draw, score in one batch, keep the best; remembers it for the next warm start."""
-        candidates = self._with_warm_start(self.uniform(), self.shifted_previous())
+        candidates = self._with_warm_start(self.with_strokes(self.uniform()), self.shifted_previous())
         costs = score(candidates)
         i = int(torch.argmin(costs))
         return self._keep(candidates[i], float(costs[i]))

@@ -17,12 +17,20 @@ Metrics per trial (:class:`TrialResult`):
   the oracle and the tracking controller, independent of the model's own predictions.
 - ``time_to_cut_s``: simulated time until the knife reached the board (successes only).
 - ``saw_amplitude_mm``: half the peak-to-peak ``p_y`` while the knife edge is below the
-  object's top (in contact), mm; 0 if it never got there.
+  object's top (in contact), mm; 0 if it never got there.  It cannot tell a sweep from
+  sawing; the two sawing metrics of :mod:`pipeline.evaluation.sawing` can:
+- ``saw_reversals``: ``p_y`` direction reversals in contact with the hysteresis
+  ``mpc.saw_hysteresis`` (m);
+- ``lateral_travel_per_mm``: ``p_y`` path length in contact / descent in contact.
 
 :func:`summarize` averages them per class and overall: ``success_rate`` over all trials;
 ``mean_cost`` and ``time_to_cut_s`` over the successful trials (the paper discards failed
-ones; ``null`` when none succeeded); ``saw_amplitude_mm`` over all trials (what the
-controller did, also when it failed).
+ones; ``null`` when none succeeded); ``saw_amplitude_mm``, ``saw_reversals`` and
+``lateral_travel_per_mm`` over all trials (what the controller did, also when it failed).
+
+Controllers: ``mpc`` (a learned model, run once per training seed by the stage, see
+:func:`run_mpc_stage`), ``damping_law`` (the same MPC with the damping-law model as its
+predictor: a physics prior, no learning), ``tracking`` and ``oracle``.
 """
 
 from __future__ import annotations
@@ -43,9 +51,12 @@ import torch
 from pipeline.config import Params
 from pipeline.control.cost import cutting_cost
 from pipeline.data.collect import stable_seed
+from pipeline.evaluation import sawing
 
-CONTROLLERS = ("mpc", "tracking", "oracle")
-METRIC_KEYS = ("success_rate", "mean_cost", "time_to_cut_s", "saw_amplitude_mm", "trials")
+CONTROLLERS = ("mpc", "tracking", "oracle", "damping_law")
+MODEL_CONTROLLERS = ("mpc", "damping_law")  # planners scored by a predictor: need data/blocks/stats.json
+METRIC_KEYS = ("success_rate", "mean_cost", "time_to_cut_s", "saw_amplitude_mm", "saw_reversals",
+               "lateral_travel_per_mm", "trials")
 TRAJECTORY_CLASSES = ("cake", "eggplant")  # the report's sawing figure (soft vs stiff)
 TRAJECTORY_COLUMNS = ("class", "trial", "t", "p_y", "p_z", "f_r_y", "f_r_z")
 DEFAULT_STATS = Path("data/blocks/stats.json")
@@ -83,6 +94,8 @@ class TrialResult:
     n_decisions: int
     decision_ms_median: Optional[float]
     wall_s: float
+    saw_reversals: int = 0
+    lateral_travel_per_mm: Optional[float] = None
     t: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     p_y: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     p_z: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
@@ -143,6 +156,44 @@ def saw_amplitude_mm(p: np.ndarray, object_top_z: float) -> float:
     return float(0.5 * (y.max() - y.min()) * 1000.0)
 
 
+def _load_normalizer(stats_path: Optional[Path]):
+    from pipeline.data.normalise import Normalizer
+
+    stats = Path(stats_path) if stats_path is not None else DEFAULT_STATS
+    if not stats.exists():
+        raise FileNotFoundError(f"{stats}: no normalisation statistics (run the preprocess stage)")
+    return Normalizer.load(stats)
+
+
+def _load_learned_model(params: Params, model_dir: Optional[Path]):
+    from pipeline.models.io import load_model
+
+    if model_dir is None:
+        raise ValueError("run_closed_loop: controller 'mpc' needs model_dir")
+    model, info = load_model(model_dir)
+    if int(info["history_blocks"]) != params.preprocess.history_blocks:
+        raise ValueError(
+            f"preprocess.history_blocks: {params.preprocess.history_blocks} but {model_dir} was trained "
+            f"with {info['history_blocks']} history blocks"
+        )
+    return model
+
+
+def damping_law_predictor(params: Params, normalizer):
+    """The damping-law model as an MPC predictor with :func:`pipeline.models.rollout.rollout`'s
+    signature: ``(1 x L x M x 9, K x H x M x 3) -> K x H x M x 3`` normalised ``Δp̂``, the
+    knife moving at ``Ka (f_s - f_r)`` with ``f_s`` held at the last block and ``Ka = mpc.ka``."""
+    from pipeline.models.damping_law import DampingLawPredictor
+
+    law = DampingLawPredictor(normalizer, 1.0 / params.sim.control_hz)
+    ka = float(params.mpc.ka)
+
+    def predict(history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
+        return law(history, future_f_r, ka)
+
+    return predict
+
+
 class TrialRunner:
     """Runs trials of one controller in this process: one env, the model loaded once."""
 
@@ -152,23 +203,13 @@ class TrialRunner:
             raise ValueError(f"controller: '{controller}' is not one of {', '.join(CONTROLLERS)}")
         self.params = params
         self.controller = controller
-        self.model = self.normalizer = None
+        self.model = self.normalizer = self.predictor = None
+        if controller in MODEL_CONTROLLERS:
+            self.normalizer = _load_normalizer(stats_path)
         if controller == "mpc":
-            if model_dir is None:
-                raise ValueError("run_closed_loop: controller 'mpc' needs model_dir")
-            from pipeline.data.normalise import Normalizer
-            from pipeline.models.io import load_model
-
-            stats = Path(stats_path) if stats_path is not None else DEFAULT_STATS
-            if not stats.exists():
-                raise FileNotFoundError(f"{stats}: no normalisation statistics (run the preprocess stage)")
-            self.model, info = load_model(model_dir)
-            if int(info["history_blocks"]) != params.preprocess.history_blocks:
-                raise ValueError(
-                    f"preprocess.history_blocks: {params.preprocess.history_blocks} but {model_dir} was trained "
-                    f"with {info['history_blocks']} history blocks"
-                )
-            self.normalizer = Normalizer.load(stats)
+            self.model = _load_learned_model(params, model_dir)
+        elif controller == "damping_law":
+            self.predictor = damping_law_predictor(params, self.normalizer)
         self._env = None
 
     @property
@@ -209,6 +250,8 @@ class TrialRunner:
             time_to_cut_s=time_to_cut if outcome == "success" else None,
             mean_cost=realised_cost(p, f_r, p_table, p_center, params),
             saw_amplitude_mm=saw_amplitude_mm(p, float(env.object_top_z)),
+            saw_reversals=sawing.saw_reversals(p[:, 1], p[:, 2], float(env.object_top_z), params.mpc.saw_hysteresis),
+            lateral_travel_per_mm=sawing.lateral_travel_per_mm(p[:, 1], p[:, 2], float(env.object_top_z)),
             n_decisions=len(decisions),
             decision_ms_median=float(np.median(decisions) * 1000.0) if decisions else None,
             wall_s=0.0,
@@ -226,7 +269,7 @@ class TrialRunner:
         n_max = int(round(params.mpc.timeout_s * params.sim.control_hz))
         kind = "oracle" if self.controller == "oracle" else params.mpc.planner
         ctrl = build_controller(params, self.model, self.normalizer, seed=stable_seed(spec.seed, "planner"),
-                                max_steps=n_max, planner_kind=kind)
+                                max_steps=n_max, planner_kind=kind, predictor=self.predictor)
         obs = env.reset(spec.class_name, params.classes[spec.class_name], spec.size, spec.seed,
                         start_clearance=params.sim.start_clearance, timeout_s=params.mpc.timeout_s)
         if kind == "oracle":
@@ -312,7 +355,8 @@ def run_closed_loop(
 def _report(r: TrialResult, i: int, n: int, progress: bool) -> TrialResult:
     if progress:
         print(f"[{i + 1}/{n}] {r.controller} {r.class_name} #{r.trial}: {r.outcome} after {r.time_s:.2f} s "
-              f"simulated, cost {r.mean_cost:.3f}, saw {r.saw_amplitude_mm:.1f} mm ({r.wall_s:.1f} s wall)",
+              f"simulated, cost {r.mean_cost:.3f}, saw {r.saw_amplitude_mm:.1f} mm, {r.saw_reversals} reversals "
+              f"({r.wall_s:.1f} s wall)",
               file=sys.stderr, flush=True)
     return r
 
@@ -330,6 +374,8 @@ def _group(results: Sequence[TrialResult]) -> Dict[str, Any]:
         "mean_cost": _mean([r.mean_cost for r in ok]),
         "time_to_cut_s": _mean([r.time_to_cut_s for r in ok]),
         "saw_amplitude_mm": _mean([r.saw_amplitude_mm for r in results]),
+        "saw_reversals": _mean([float(r.saw_reversals) for r in results]),
+        "lateral_travel_per_mm": _mean([r.lateral_travel_per_mm for r in results]),
         "trials": len(results),
     }
 
@@ -364,7 +410,7 @@ def write_trajectories(results: Sequence[TrialResult], path: Path,
 def trial_table(results: Sequence[TrialResult]) -> List[Dict[str, Any]]:
     """One plain dict per trial (no arrays, no wall-clock timings): outcome and metrics."""
     keys = ("class_name", "role", "trial", "seed", "size", "controller", "outcome", "time_s", "time_to_cut_s",
-            "mean_cost", "saw_amplitude_mm", "n_decisions")
+            "mean_cost", "saw_amplitude_mm", "saw_reversals", "lateral_travel_per_mm", "n_decisions")
     return [{k: getattr(r, k) for k in keys} for r in results]
 
 
@@ -381,24 +427,91 @@ def timing(results: Sequence[TrialResult]) -> Dict[str, Optional[float]]:
     }
 
 
+def model_seed_dirs(params: Params, model_dir: Path) -> Dict[int, Path]:
+    """``{seed: models/<name>/seed<s>}`` for every seed of ``train.seeds``, checked; a model
+    saved directly in ``model_dir`` (no seed sub-directories) is the one seed it records."""
+    from pipeline.models.io import list_seeds
+
+    model_dir = Path(model_dir)
+    found = set(list_seeds(model_dir))
+    if not found and (model_dir / "model.pt").exists():
+        return {int(params.train.seeds[0]): model_dir}
+    missing = [int(s) for s in params.train.seeds if int(s) not in found]
+    if missing:
+        raise FileNotFoundError(f"{model_dir}: no trained model for train.seeds {missing} "
+                                f"(found seeds {sorted(found)}); run the train stage")
+    return {int(s): model_dir / f"seed{int(s)}" for s in params.train.seeds}
+
+
+def _mean_std(values: Sequence[Optional[float]]) -> tuple[Optional[float], Optional[float]]:
+    """Mean and sample std (ddof=1, 0 for one value) of the defined values; None if none is."""
+    arr = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=np.float64)
+    if arr.size == 0:
+        return None, None
+    return float(arr.mean()), float(arr.std(ddof=1)) if arr.size > 1 else 0.0
+
+
+def summarize_seeds(per_seed: Dict[int, dict]) -> dict:
+    """Mean ± std over seeds of :func:`summarize` outputs (same trials for every seed).
+
+    Every metric of every group (``overall``, ``classes.<class>``) is the mean over the
+    seeds where it is defined, with ``<metric>_std`` the sample std (0 for one seed);
+    ``trials`` is the trials per seed; ``seeds`` lists them and ``per_seed.seed<s>`` keeps
+    each seed's own summary.
+    """
+    seeds = sorted(per_seed)
+
+    def group(get) -> Dict[str, Any]:
+        out: Dict[str, Any] = {}
+        for key in METRIC_KEYS:
+            if key == "trials":
+                out[key] = get(seeds[0])["trials"]
+                continue
+            out[key], out[f"{key}_std"] = _mean_std([get(s).get(key) for s in seeds])
+        return out
+
+    classes = list(per_seed[seeds[0]]["classes"])
+    return {
+        "overall": group(lambda s: per_seed[s]["overall"]),
+        "classes": {c: group(lambda s, c=c: per_seed[s]["classes"][c]) for c in classes},
+        "seeds": seeds,
+        "per_seed": {f"seed{s}": per_seed[s] for s in seeds},
+    }
+
+
 def run_mpc_stage(params: Params, name: str, controller: str = "mpc", root: Path | str = ".") -> dict:
     """The ``mpc`` stage: run the trials, write ``metrics/mpc/<name>.json`` and
     ``plots/mpc/<name>/`` (``trajectories.csv``, ``trials.json`` the per-trial outcomes);
-    every output is reproducible, the wall-clock :func:`timing` is printed only."""
+    every output is reproducible, the wall-clock :func:`timing` is printed only.
+
+    ``mpc`` runs the same trials with the model of every seed of ``train.seeds``
+    (``models/<name>/seed<s>``): the metrics are :func:`summarize_seeds` (mean ± std over
+    seeds, ``per_seed`` kept), ``trials.json`` holds every seed's trials (``model_seed``),
+    ``trajectories.csv`` the first seed's.  A baseline controller runs once.
+    """
     root = Path(root)
-    model_dir = root / "models" / name if controller == "mpc" else None
-    if model_dir is not None and not model_dir.exists():
-        raise FileNotFoundError(f"{model_dir}: no trained model '{name}' (run the train stage)")
     if controller == "oracle" and not params.mpc.oracle:
         raise ValueError("mpc.oracle: is false; the oracle runs K x H x M simulated steps per decision "
                          "(minutes per trial, see docs/mpc.md), set mpc.oracle=true to run it")
-    results = run_closed_loop(params, controller, model_dir, stats_path=root / DEFAULT_STATS, progress=True)
-    metrics = summarize(results)
+    stats = root / DEFAULT_STATS
+    if controller == "mpc":
+        model_dir = root / "models" / name
+        if not model_dir.exists():
+            raise FileNotFoundError(f"{model_dir}: no trained model '{name}' (run the train stage)")
+        dirs = model_seed_dirs(params, model_dir)
+        runs = {s: run_closed_loop(params, controller, d, stats_path=stats, progress=True) for s, d in dirs.items()}
+        metrics = summarize_seeds({s: summarize(r) for s, r in runs.items()})
+    else:
+        runs = {None: run_closed_loop(params, controller, None, stats_path=stats, progress=True)}
+        metrics = summarize(runs[None])
     out = root / "metrics" / "mpc" / f"{name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     plots = root / "plots" / "mpc" / name
-    write_trajectories(results, plots / "trajectories.csv")
-    (plots / "trials.json").write_text(json.dumps(trial_table(results), indent=1) + "\n")
-    print(f"{name}: timing {json.dumps(timing(results))}", file=sys.stderr)
+    first = next(iter(runs.values()))
+    write_trajectories(first, plots / "trajectories.csv")
+    rows = [dict(row, model_seed=s) for s, results in runs.items() for row in trial_table(results)]
+    (plots / "trials.json").write_text(json.dumps(rows, indent=1) + "\n")
+    all_results = [r for results in runs.values() for r in results]
+    print(f"{name}: timing {json.dumps(timing(all_results))}", file=sys.stderr)
     return metrics
