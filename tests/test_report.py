@@ -135,7 +135,7 @@ def test_tables_carry_the_numbers_of_the_files(tmp_path, params):
         for c, v in m["classes"].items():
             col = cost["header"].index(c + ("*" if c == "cheese" else "")) - 1
             assert num(cost[label][col]) == pytest.approx(v["success_rate"], rel=1e-3)
-    assert overall[labels["rnn"]] == ["not run"] * 5
+    assert overall[labels["rnn"]] == ["not run"] * (len(rp.MPC_METRICS) + 1)
     assert cost[labels["lstm"]][cost["header"].index("cheese*") - 1] == "not run"
     # per-class tables list the classes in params order, unseen ones marked
     assert cost["header"][1:] == ["banana", "cake", "eggplant", "cheese*", "overall"]
@@ -205,3 +205,54 @@ def test_report_reads_what_the_evaluate_stage_writes(tmp_path, params):
     assert [num(curve[str(h)][1]) for h in range(1, params.evaluate.max_horizon + 1)] == pytest.approx(
         m["val_mse_by_horizon_mm2"], rel=1e-3)
     assert (tmp_path / "reports" / "mse_vs_horizon.png").exists()
+
+
+def _mpc_file(root: Path, name: str, classes: Dict[str, dict]) -> None:
+    _write(root / "metrics" / "mpc" / f"{name}.json",
+           json.dumps({"overall": {"success_rate": 1.0, "trials": 5}, "classes": classes}))
+
+
+def test_closed_loop_targets_are_computed_from_the_files(tmp_path):
+    params = load_params(PROJECT_ROOT, profiles=["test"], overrides=[
+        "report.stiff_classes=[eggplant,potato]", "report.soft_classes=[cake]"])
+    c = lambda sr, cost, rev: {"success_rate": sr, "mean_cost": cost, "saw_reversals": rev}  # noqa: E731
+    _mpc_file(tmp_path, "lstm_lr_c", {"cake": c(1.0, 1.0, 1.0), "eggplant": c(1.0, 2.0, 4.0), "potato": c(0.8, 3.0, 3.0)})
+    _mpc_file(tmp_path, "lstm", {"cake": c(1.0, 9.0, 2.0), "eggplant": c(0.9, 9.0, 3.0), "potato": c(0.9, 9.0, 3.0)})
+    _mpc_file(tmp_path, "tracking", {"cake": c(1.0, 5.0, 0.0), "eggplant": c(1.0, 5.0, 0.0), "potato": c(1.0, 1.0, 0.0)})
+    _mpc_file(tmp_path, "damping_law", {"cake": c(1.0, 1.0, 0.0), "eggplant": c(0.6, 1.0, 0.0), "potato": c(0.6, 1.0, 0.0)})
+    _write(tmp_path / "metrics" / "mpc" / "push.json", json.dumps({
+        "best_force": {"cake": 4.0, "eggplant": 12.0, "potato": 12.0},
+        "by_force": {"4.0": {"cake": {"success_rate": 1.0, "time_to_cut_s": 1.0}},
+                     "12.0": {"eggplant": {"success_rate": 0.6, "time_to_cut_s": 3.0},
+                              "potato": {"success_rate": 0.8, "time_to_cut_s": 3.0}}}}))
+    run = rp.load_run(params, tmp_path)
+    checks = rp.target_checks(params, run)
+
+    def check(model: str, word: str) -> dict:
+        return next(ch for ch in checks if ch["model"] == model and word in ch["target"])
+
+    lr = params.models["lstm_lr_c"].label
+    lstm = params.models["lstm"].label
+    assert check(lr, "every class")["met"] is False and "potato 0.8" in check(lr, "every class")["measured"]
+    assert check(lstm, "every class")["met"] is True
+    push = check(lr, "push")
+    assert push["met"] is False and "potato 0.8 vs 0.8" in push["measured"]  # not strictly higher
+    assert check(lr, "damping")["met"] is True and check(lr, "damping")["measured"].startswith("2 of 2")
+    assert check(lr, "saw_reversals")["met"] is True and check(lr, "saw_reversals")["measured"] == "stiff 3.5, soft 1"
+    assert check(lstm, "saw_reversals")["met"] is False  # 3 >= 3 but not >= 2 x 2
+    cost = check(lr, "cost")
+    assert cost["target"] == "mean cost < tracking on >= 3 of 3 classes" and cost["measured"] == "2 of 3"
+    assert cost["met"] is False
+    rnn = [ch for ch in rp.target_checks(params, run) if ch["model"] == params.models["rnn"].label]
+    assert [ch["met"] for ch in rnn] == [None]  # not run: no verdict
+    md = rp.write_report(params, tmp_path, "reports").read_text()
+    assert "### Targets (issue #13)" in md and "**short**" in md
+    table = find_table(md, "Model", "overall")  # success rate per class, with the best push row
+    assert table[rp.PUSH_FILE[1]][table["header"].index("eggplant") - 1] == "0.6 (12 N)"
+
+
+def test_stiff_and_soft_classes_are_validated():
+    with pytest.raises(ParamsError, match="report.stiff_classes"):
+        load_params(PROJECT_ROOT, profiles=["test"], overrides=["report.stiff_classes=[durian]"])
+    with pytest.raises(ParamsError, match="report.soft_classes"):
+        load_params(PROJECT_ROOT, profiles=["test"], overrides=["report.soft_classes=[eggplant]"])

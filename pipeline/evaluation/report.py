@@ -7,7 +7,10 @@ never filled in):
   ``params.models`` and the ``const_velocity`` baseline (Table II, Fig. 3);
 * ``metrics/embedding.json`` + ``plots/embedding.png`` (Fig. 2);
 * ``metrics/mpc/<name>.json`` + ``plots/mpc/<name>/trajectories.csv`` for every model and the
-  ``tracking`` baseline (Table I, Fig. 4);
+  ``tracking`` baseline (Table I, Fig. 4), the ``damping_law`` MPC and the ``oracle``;
+  ``metrics/mpc/push.json`` (the constant-push ladder: ``best_force.<class>``,
+  ``by_force.<F>.<class>``) for the best constant push per class; the closed-loop targets
+  of issue #13 are checked from these files (:func:`target_checks`);
 * ``data/blocks/meta.json`` (data sizes).
 
 Outputs: ``reports/report.md``, ``reports/mse_vs_horizon.png``, ``reports/embedding.png``,
@@ -35,13 +38,23 @@ NOT_RUN = "not run"
 MISSING_VALUE = "n/a"  # the file exists but holds no value (e.g. no unseen trials)
 EVAL_BASELINE = ("const_velocity", "Constant velocity (baseline)")
 MPC_BASELINE = ("tracking", "Tracking controller (baseline)")
+MPC_EXTRA = (("damping_law", "Damping-law MPC (no learning)"), ("oracle", "Oracle (simulator-scored planner)"))
+PUSH_FILE = ("push", "Best constant push (per class)")
 PACKAGES = ("torch", "lightning", "pybullet", "dvc", "optuna")
 MPC_METRICS = (
     ("success_rate", "Success rate (0-1)"),
     ("mean_cost", "Mean cost"),
     ("time_to_cut_s", "Time to cut (s)"),
     ("saw_amplitude_mm", "Sawing amplitude (mm)"),
+    ("saw_reversals", "Sawing reversals per trial"),
+    ("lateral_travel_per_mm", "Lateral travel per mm cut"),
 )
+# issue #13's closed-loop targets (what the default run must show; checked, never assumed)
+TARGET_SUCCESS = 0.9  # every class, every learned variant
+TARGET_REVERSALS_STIFF = 3.0  # mean saw_reversals per trial on the stiff classes ...
+TARGET_REVERSALS_RATIO = 2.0  # ... and at least this times the soft classes' mean
+TARGET_BEATS_DAMPING_LAW = 2  # stiff classes with success above the damping-law MPC
+TARGET_COST_FRACTION = 7 / 9  # classes with a mean cost below the tracking controller's
 TRAJECTORY_COLUMNS = ("class", "trial", "t", "p_y", "p_z")
 CURVE_COLUMNS = ("horizon", "horizon_s", "mse_mm2")
 MSE_DEFINITION = (
@@ -156,6 +169,8 @@ class RunFiles:
     embedding_png: Optional[Path]
     blocks_meta: Optional[dict]
     test_horizon: Optional[int] = None
+    mpc_extra: List[Variant] = None  # type: ignore[assignment]  # damping-law MPC, oracle
+    push: Optional[dict] = None  # metrics/mpc/push.json
 
 
 def _test_horizon(variants: Sequence[Variant]) -> Optional[int]:
@@ -195,9 +210,13 @@ def load_run(params: Params, root: Path | str) -> RunFiles:
     variants = [variant(n, m.label or n) for n, m in params.models.items()]
     eval_baseline = variant(*EVAL_BASELINE, baseline=True)
     mpc_baseline = variant(*MPC_BASELINE, baseline=True)
-    for v in variants + [mpc_baseline]:
+    mpc_extra = [variant(n, label, baseline=True) for n, label in MPC_EXTRA]
+    for v in variants + [mpc_baseline] + mpc_extra:
         if v.mpc is not None and not isinstance(v.mpc.get("overall"), dict):
             raise ReportError(f"metrics/mpc/{v.name}.json: no 'overall' object")
+    push = read_json(root / "metrics" / "mpc" / f"{PUSH_FILE[0]}.json")
+    if push is not None and not (isinstance(push.get("best_force"), dict) and isinstance(push.get("by_force"), dict)):
+        raise ReportError(f"metrics/mpc/{PUSH_FILE[0]}.json: needs 'best_force' and 'by_force' objects")
     png = root / "plots" / "embedding.png"
     run = RunFiles(
         variants=variants,
@@ -206,6 +225,8 @@ def load_run(params: Params, root: Path | str) -> RunFiles:
         embedding=read_json(root / "metrics" / "embedding.json"),
         embedding_png=png if png.exists() else None,
         blocks_meta=read_json(root / "data" / "blocks" / "meta.json"),
+        mpc_extra=mpc_extra,
+        push=push,
     )
     run.test_horizon = _test_horizon(variants + [eval_baseline])
     return run
@@ -350,22 +371,58 @@ def _mpc_classes(params: Params, variants: Sequence[Variant]) -> List[str]:
     return ordered + sorted(present - set(ordered))
 
 
+def _cell(group: Optional[dict], key: str) -> str:
+    """``mean ± std`` over seeds where the file has ``<key>_std``, else the value."""
+    if group is None:
+        return NOT_RUN
+    return fmt_mean_std(group.get(key), group.get(f"{key}_std"))
+
+
+def best_push(push: Optional[dict], class_name: str) -> Optional[dict]:
+    """The best constant push of ``class_name`` from ``push.json``: ``{force, success_rate,
+    time_to_cut_s}``, or None when the ladder did not run that class."""
+    if push is None or class_name not in push["best_force"]:
+        return None
+    force = push["best_force"][class_name]
+    by = push["by_force"]
+    key = next((k for k in by if _same_force(k, force)), None)
+    row = (by.get(key) or {}).get(class_name) if key is not None else None
+    if row is None:
+        raise ReportError(f"metrics/mpc/push.json: best_force.{class_name} = {force} has no by_force entry")
+    return {"force": force, "success_rate": row.get("success_rate"), "time_to_cut_s": row.get("time_to_cut_s")}
+
+
+def _same_force(key: Any, force: Any) -> bool:
+    try:
+        return abs(float(key) - float(force)) < 1e-9
+    except (TypeError, ValueError):
+        return str(key) == str(force)
+
+
+def _mpc_rows(run: RunFiles) -> List[Variant]:
+    return run.variants + [run.mpc_baseline] + list(run.mpc_extra or [])
+
+
 def _closed_loop_section(params: Params, run: RunFiles) -> List[str]:
     lines = ["## Closed loop (Table I)", ""]
-    rows_v = run.variants + [run.mpc_baseline]
-    if all(v.mpc is None for v in rows_v):
+    rows_v = _mpc_rows(run)
+    if all(v.mpc is None for v in rows_v) and run.push is None:
         return lines + [f"metrics/mpc: {NOT_RUN}", ""]
     classes = _mpc_classes(params, rows_v)
+    if run.push is not None:
+        classes += [c for c in params.classes if c in run.push["best_force"] and c not in classes]
     # the paper marks the classes never seen in training with an asterisk
     header = [f"{c}*" if c in params.classes and params.classes[c].split == "unseen" else c for c in classes]
-    lines += ["Overall, per model (classes marked * are unseen in training):", ""]
+    lines += ["All controllers on the same trials (object sizes and seeds from `mpc.seed`). Learned models: "
+              "mean ± std over the seeds of `train.seeds`; classes marked * are unseen in training. "
+              "The oracle runs only in a slow profile (`mpc.oracle: true`).", ""]
     rows = []
     for v in rows_v:
         if v.mpc is None:
             rows.append([v.label] + [NOT_RUN] * (len(MPC_METRICS) + 1))
             continue
         o = v.mpc["overall"]
-        rows.append([v.label, fmt(o.get("trials"))] + [fmt(o.get(k)) for k, _ in MPC_METRICS])
+        rows.append([v.label, fmt(o.get("trials"))] + [_cell(o, k) for k, _ in MPC_METRICS])
     lines += table(["Model", "trials"] + [t for _, t in MPC_METRICS], rows)
     for key, title in MPC_METRICS:
         lines += ["", f"{title}, per class:", ""]
@@ -375,11 +432,106 @@ def _closed_loop_section(params: Params, run: RunFiles) -> List[str]:
                 rows.append([v.label] + [NOT_RUN] * (len(classes) + 1))
                 continue
             per = v.mpc.get("classes") or {}
-            cells = [fmt(per[c].get(key)) if c in per else NOT_RUN for c in classes]
-            rows.append([v.label] + cells + [fmt(v.mpc["overall"].get(key))])
+            cells = [_cell(per[c], key) if c in per else NOT_RUN for c in classes]
+            rows.append([v.label] + cells + [_cell(v.mpc["overall"], key)])
+        if key in ("success_rate", "time_to_cut_s"):
+            if run.push is None:
+                rows.append([PUSH_FILE[1]] + [NOT_RUN] * (len(classes) + 1))
+            else:
+                pushes = [best_push(run.push, c) for c in classes]
+                cells = [NOT_RUN if b is None else f"{fmt(b[key])} ({fmt(b['force'])} N)" for b in pushes]
+                rows.append([PUSH_FILE[1]] + cells + [MISSING_VALUE])
         lines += table(["Model"] + header + ["overall"], rows)
     lines += ["", f"{MISSING_VALUE}: the metrics file holds no value (e.g. mean cost and time to cut "
-              "when no trial of the class succeeded)."]
+              "when no trial of the class succeeded). Best constant push: the force of the push ladder "
+              "with the highest success (then the shortest time) per class, in brackets."]
+    lines += [""] + _targets_section(params, run)
+    return lines + [""]
+
+
+def _class_value(v: Variant, c: str, key: str) -> Optional[float]:
+    if v.mpc is None:
+        return None
+    value = ((v.mpc.get("classes") or {}).get(c) or {}).get(key)
+    return None if value is None else float(value)
+
+
+def target_checks(params: Params, run: RunFiles) -> List[Dict[str, Any]]:
+    """Issue #13's targets for every learned variant, computed from the metrics files.
+
+    Each check: ``{"model", "target", "measured", "met"}`` with ``met`` None when an input
+    did not run.  Stiff and soft classes are ``report.stiff_classes`` / ``soft_classes``.
+    """
+    stiff, soft = list(params.report.stiff_classes), list(params.report.soft_classes)
+    damping = next((v for v in run.mpc_extra or [] if v.name == MPC_EXTRA[0][0]), None)
+    checks: List[Dict[str, Any]] = []
+    for v in run.variants:
+        add = lambda target, measured, met: checks.append(  # noqa: E731
+            {"model": v.label, "target": target, "measured": measured, "met": met})
+        if v.mpc is None:
+            add("all targets", NOT_RUN, None)
+            continue
+        classes = [c for c in params.classes if c in (v.mpc.get("classes") or {})]
+        sr = {c: _class_value(v, c, "success_rate") for c in classes}
+        low = [f"{c} {fmt(x)}" for c, x in sr.items() if x is None or x < TARGET_SUCCESS]
+        add(f"success >= {fmt(TARGET_SUCCESS)} on every class",
+            "all classes met" if not low else "short: " + ", ".join(low), not low and bool(classes))
+        # stiff classes: above the best constant push, and above the damping-law MPC on some
+        if run.push is None:
+            add("stiff classes: success > best constant push", f"push.json {NOT_RUN}", None)
+        else:
+            cells, status = [], []
+            for c in stiff:
+                b, x = best_push(run.push, c), sr.get(c)
+                if b is None or x is None or b["success_rate"] is None:
+                    cells.append(f"{c} {NOT_RUN}")
+                    status.append(None)
+                else:
+                    cells.append(f"{c} {fmt(x)} vs {fmt(b['success_rate'])}")
+                    status.append(x > b["success_rate"])
+            ok = False if False in status else (None if None in status else True)
+            add("stiff classes: success > best constant push (every one)", "; ".join(cells), ok)
+        if damping is None or damping.mpc is None:
+            add(f"success > damping-law MPC on >= {TARGET_BEATS_DAMPING_LAW} stiff classes",
+                f"damping_law {NOT_RUN}", None)
+        else:
+            pairs = [(c, sr.get(c), _class_value(damping, c, "success_rate")) for c in stiff]
+            wins = [c for c, x, d in pairs if x is not None and d is not None and x > d]
+            add(f"success > damping-law MPC on >= {TARGET_BEATS_DAMPING_LAW} stiff classes",
+                f"{len(wins)} of {len(stiff)} (" + "; ".join(f"{c} {fmt(x)} vs {fmt(d)}" for c, x, d in pairs) + ")",
+                len(wins) >= TARGET_BEATS_DAMPING_LAW)
+        rev_stiff = [x for c in stiff if (x := _class_value(v, c, "saw_reversals")) is not None]
+        rev_soft = [x for c in soft if (x := _class_value(v, c, "saw_reversals")) is not None]
+        if rev_stiff and rev_soft:
+            ms, mo = float(np.mean(rev_stiff)), float(np.mean(rev_soft))
+            add(f"saw_reversals: stiff mean >= {fmt(TARGET_REVERSALS_STIFF)} and >= "
+                f"{fmt(TARGET_REVERSALS_RATIO)} x soft mean", f"stiff {fmt(ms)}, soft {fmt(mo)}",
+                ms >= TARGET_REVERSALS_STIFF and ms >= TARGET_REVERSALS_RATIO * mo)
+        else:
+            add("saw_reversals on stiff vs soft classes", NOT_RUN, None)
+        if run.mpc_baseline.mpc is None:
+            add("mean cost < tracking controller", f"tracking {NOT_RUN}", None)
+        else:
+            pairs = [(c, _class_value(v, c, "mean_cost"), _class_value(run.mpc_baseline, c, "mean_cost"))
+                     for c in classes]
+            better = [c for c, x, t in pairs if x is not None and t is not None and x < t]
+            need = int(np.ceil(TARGET_COST_FRACTION * len(classes) - 1e-9))
+            add(f"mean cost < tracking on >= {need} of {len(classes)} classes",
+                f"{len(better)} of {len(classes)}", len(better) >= need)
+    return checks
+
+
+def _targets_section(params: Params, run: RunFiles) -> List[str]:
+    checks = target_checks(params, run)
+    if not checks:
+        return []
+    lines = ["### Targets (issue #13)", "",
+             f"Stiff classes: {', '.join(params.report.stiff_classes)}; soft classes: "
+             f"{', '.join(params.report.soft_classes)} (`report.stiff_classes` / `report.soft_classes`). "
+             "Computed from the metrics above; *short* = the run falls short of the target.", ""]
+    verdict = {True: "met", False: "**short**", None: NOT_RUN}
+    lines += table(["Model", "target", "measured", "verdict"],
+                   [(c["model"], c["target"], c["measured"], verdict[c["met"]]) for c in checks])
     return lines + [""]
 
 
@@ -405,7 +557,7 @@ def first_trial(traj: Dict[str, List[str]], class_name: str) -> Optional[figures
 
 def _sawing_section(params: Params, run: RunFiles, out_dir: Path) -> List[str]:
     lines = ["## Sawing trajectories (Fig. 4)", ""]
-    rows_v = run.variants + [run.mpc_baseline]
+    rows_v = _mpc_rows(run)
     for cls in params.report.sawing_classes:
         trajs, missing = [], []
         for v in rows_v:
