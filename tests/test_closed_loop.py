@@ -169,3 +169,40 @@ def test_missing_inputs_are_named(params, tmp_path):
         run_closed_loop(params, "pid", None, classes=["cake"], trials_per_class=1)
     with pytest.raises(ValueError, match="mpc.oracle"):
         run_mpc_stage(params, "oracle", controller="oracle", root=tmp_path)
+
+
+def test_a_model_runs_once_per_training_seed_on_the_same_trials(params, tmp_path):
+    _, stats = _model_files(tmp_path, params)
+    for seed in (0, 1):
+        torch.manual_seed(seed + 10)
+        save_model(tmp_path / "models" / "duo" / f"seed{seed}", LSTMDynamics(block_size=params.preprocess.block_size),
+                   {"name": "duo", "label": "duo", "seed": seed, "history_blocks": params.preprocess.history_blocks})
+    short = dataclasses.replace(params, mpc=dataclasses.replace(params.mpc, timeout_s=0.3, trials_per_class=1),
+                                train=dataclasses.replace(params.train, seeds=[0, 1]),
+                                classes={k: params.classes[k] for k in ("cake", "eggplant")})
+    m = run_mpc_stage(short, "duo", root=tmp_path)
+    assert m["seeds"] == [0, 1] and set(m["per_seed"]) == {"seed0", "seed1"}
+    for c in ("cake", "eggplant"):
+        per = [m["per_seed"][f"seed{s}"]["classes"][c] for s in (0, 1)]
+        got = m["classes"][c]
+        assert got["saw_amplitude_mm"] == pytest.approx(np.mean([p["saw_amplitude_mm"] for p in per]))
+        assert got["saw_amplitude_mm_std"] == pytest.approx(np.std([p["saw_amplitude_mm"] for p in per], ddof=1))
+        assert got["trials"] == 1
+    trials = json.loads((tmp_path / "plots" / "mpc" / "duo" / "trials.json").read_text())
+    by_seed = {s: [(t["class_name"], t["seed"], t["size"]) for t in trials if t["model_seed"] == s] for s in (0, 1)}
+    assert by_seed[0] == by_seed[1] and len(by_seed[0]) == 2  # the same trials for every seed
+    with pytest.raises(FileNotFoundError, match=r"train.seeds \[2\]"):
+        run_mpc_stage(dataclasses.replace(short, train=dataclasses.replace(params.train, seeds=[0, 2])), "duo",
+                      root=tmp_path)
+
+
+def test_damping_law_mpc_runs_the_same_trials_without_a_model(params, tmp_path):
+    _, stats = _model_files(tmp_path, params)
+    short = dataclasses.replace(params, mpc=dataclasses.replace(params.mpc, timeout_s=0.5))
+    (r,) = run_closed_loop(short, "damping_law", None, classes=["eggplant"], trials_per_class=1, workers=1,
+                           stats_path=stats)
+    spec = plan_trials(short, ["eggplant"], 1)[0]
+    assert r.controller == "damping_law" and r.seed == spec.seed and r.size == spec.size
+    assert r.n_decisions == -(-len(r.t) // params.preprocess.block_size)
+    # the law: descent grows with f_r.z and nothing rewards lateral force, so it pushes down hard
+    assert r.f_r_z.mean() > 0.8 * params.mpc.sampling.fz[1] and r.p_z[-1] < r.p_z[0]

@@ -208,3 +208,38 @@ def test_oracle_scores_in_the_simulator_and_restores_it(params):
 def test_model_planners_need_a_model(params):
     with pytest.raises(ValueError, match="needs a model"):
         build_controller(params, None, None, seed=0, max_steps=10)
+
+
+def test_stroke_candidates_reverse_f_y_once_and_are_chosen_only_by_the_score(params):
+    cfg = dataclasses.replace(params.mpc, horizon=5,
+                              sampling=dataclasses.replace(params.mpc.sampling, strokes=6))
+    planner = Planner(cfg, seed=1)
+    c = planner.with_strokes(planner.uniform())
+    strokes, held = c[-6:], c[:-6]
+    assert torch.equal(held, held[:, :1].expand_as(held))  # the others still hold one force
+    lo, hi = cfg.sampling.fy
+    for s in strokes:
+        signs = torch.sign(s[:, 0])
+        assert int((signs[1:] != signs[:-1]).sum()) == 1  # exactly one reversal
+        assert float(s[:, 0].abs().min()) >= 0.5 * max(abs(lo), abs(hi)) - 1e-6
+        assert torch.all(s[:, 1] == s[0, 1]) and cfg.sampling.fz[0] <= float(s[0, 1]) <= cfg.sampling.fz[1]
+    # the planner keeps what the score prefers: a reversal when it pays, a held force when not
+    reverse = lambda c: -(c[:, 0, 0] - c[:, -1, 0]).abs()  # noqa: E731
+    assert int(torch.sign(Planner(cfg, seed=1).plan(reverse).forces[:, 0]).diff().abs().sum()) == 2
+    still = Planner(cfg, seed=1).plan(lambda c: c[..., 0].abs().sum(dim=1))  # lateral force costs
+    assert torch.equal(still.forces, still.forces[:1].expand_as(still.forces))
+    assert Planner(params.mpc, seed=1).with_strokes(Planner(params.mpc, seed=1).uniform()).shape[0] == cfg.n_candidates
+
+
+def test_any_predictor_with_rollouts_signature_drives_the_mpc(params):
+    from pipeline.models.damping_law import DampingLawPredictor
+
+    env = PointKnifeEnv(top=0.03, stiffness=100.0, start=0.05)
+    law = DampingLawPredictor(identity_normalizer(), 1.0 / params.sim.control_hz)
+    ctrl = build_controller(params, None, identity_normalizer(), seed=0, max_steps=4000,
+                            predictor=lambda h, f: law(h, f, params.mpc.ka))
+    obs = _run(env, ctrl, 4000)
+    assert obs.done and obs.outcome == "success"
+    assert ctrl.f_r[: ctrl.n, 2].mean() > 0.5 * params.mpc.sampling.fz[1]  # the law: more force, more descent
+    with pytest.raises(ValueError, match="exactly one"):
+        ModelScorer(FreeSpaceDynamics(), identity_normalizer(), params, predictor=lambda h, f: f)
