@@ -86,7 +86,7 @@ def test_space_loads_per_arch_and_skips_unset_gamma(project):
     assert {d.key for d in rnn.dimensions} == {f"models.rnn.stages.{i}.{k}" for i in range(3)
                                                for k in ("lr", "weight_decay")}
     mpc = load_space(project / "conf" / "tune" / "mpc.yaml", "mpc", "lstm", base, project, profiles=["test"])
-    assert {d.key.split(".")[-1] for d in mpc.dimensions} == {"c_cut", "c_saw", "c_v", "d", "eps"}
+    assert {d.key.split(".")[-1] for d in mpc.dimensions} == {"c_cut", "c_cut_linear", "c_saw", "c_v", "d", "eps", "strokes"}
 
 
 def test_budget_key_must_be_a_params_key(project):
