@@ -206,3 +206,31 @@ def test_damping_law_mpc_runs_the_same_trials_without_a_model(params, tmp_path):
     assert r.n_decisions == -(-len(r.t) // params.preprocess.block_size)
     # the law: descent grows with f_r.z and nothing rewards lateral force, so it pushes down hard
     assert r.f_r_z.mean() > 0.8 * params.mpc.sampling.fz[1] and r.p_z[-1] < r.p_z[0]
+
+
+def _hold(params, force, seconds=3.0):
+    """Press f_r,z = force through the damping law on an uncuttable eggplant; the outcome."""
+    from pipeline.control.damping import damping_command
+    from pipeline.sim.env import CuttingEnv
+
+    cls0 = params.classes["eggplant"]
+    cls = dataclasses.replace(cls0, material=dataclasses.replace(cls0.material, flesh_toughness=1e6,
+                                                                 skin_toughness=1e6))
+    size = {k: float(np.mean(v)) for k, v in dataclasses.asdict(cls.size).items()}
+    ka = np.full(3, params.mpc.ka)
+    with CuttingEnv(params.sim) as env:
+        obs = env.reset("probe", cls, size, 0, timeout_s=seconds + 1.0)
+        for _ in range(int(seconds * params.sim.control_hz)):
+            obs = env.step(damping_command(obs.f_s, np.array([0.0, 0.0, force]), ka))
+            if obs.done:
+                return obs.outcome
+    return "holding"
+
+
+@pytest.mark.slow
+def test_the_force_box_top_is_what_the_arm_can_hold():
+    """docs/mpc.md "The force box": the top of mpc.sampling.fz is held, 1 N more is not."""
+    params = load_params(PROJECT_ROOT)
+    top = params.mpc.sampling.fz[1]
+    assert _hold(params, top) == "holding"
+    assert _hold(params, top + 1.0) == "torque_limit"
