@@ -249,17 +249,18 @@ class ReportConfig:
 # --------------------------------------------------------------------------- mpc
 @dataclass
 class CostConfig:
-    """The paper's Appendix cost: c_cut max(0, p_z - p_table)^2 + c_saw max(0,|p_y - p_c| - d + eps)^2 + c_v |v|^2.
+    """The paper's Appendix cost plus a linear cut term: c_cut h^2 + c_cut_linear h
+    + c_saw max(0,|p_y - p_c| - d + eps)^2 + c_v |v|^2, h = max(0, p_z - p_table).
 
     SI units (m, N), position terms averaged over a block's M steps and summed over the H
-    blocks: c_cut 1e3 makes a decision 3 cm above the board cost ~5; c_v 1e-7 keeps the
-    effort a tie-breaker (<= 3e-4 per decision) so it never stops the descent (docs/mpc.md).
+    blocks; the linear term keeps the value of a millimetre of descent at the board, so the
+    effort weight c_v can matter (docs/mpc.md "How the defaults were chosen").
     """
 
     c_cut: float = _f(1.0e3, ge=0)
     c_cut_linear: float = _f(30.0, ge=0)  # per m: the cut term's gradient near the board
     c_saw: float = _f(1.0e4, ge=0)
-    c_v: float = _f(1.0e-7, ge=0)
+    c_v: float = _f(1.0e-6, ge=0)
     d: float = _f(0.02, gt=0)  # sawing half-range around the centre (m) ...
     eps: float = _f(0.005, ge=0)  # ... minus this margin is free of cost
 
