@@ -135,7 +135,7 @@ def test_tracking_baseline_runs_the_same_trials(params):
     (r,) = run_closed_loop(short, "tracking", None, classes=["cake"], trials_per_class=1, workers=1)
     spec = plan_trials(short, ["cake"], 1)[0]
     assert r.controller == "tracking" and r.seed == spec.seed and r.size == spec.size
-    assert r.outcome in ("success", "timeout") and r.time_s <= 1.0 + 1e-6
+    assert r.outcome == "timeout" and r.time_s == pytest.approx(1.0, abs=0.01)  # 2 cm of air at 4 mm/s
     assert np.isfinite(r.mean_cost) and r.n_decisions == 0
 
 
