@@ -212,7 +212,8 @@ mpc:
     c_cut: 1.0e3
     c_cut_linear: 30.0       # per m: linear in the height above the board, its gradient does not vanish there
     c_saw: 1.0e4
-    c_v: 1.0e-6               # effort: lowers the lateral force on soft classes (docs/mpc.md "How the defaults were chosen")
+    # c_v, effort: lowers the lateral force on soft classes (docs/mpc.md "How the defaults were chosen")
+    c_v: 1.0e-6
     d: 0.02
     eps: 0.005
   sampling:

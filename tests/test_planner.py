@@ -83,8 +83,9 @@ def test_same_seed_same_plans_different_seed_different(params):
 
 @pytest.mark.parametrize("kind", ["cem", "mppi"])
 def test_cem_and_mppi_beat_one_round_of_shooting_on_a_quadratic(params, kind):
+    box = dataclasses.replace(params.mpc.sampling, fy=[-15.0, 15.0], fz=[0.0, 20.0])  # the optimum well inside
     cfg = dataclasses.replace(params.mpc, n_candidates=64, horizon=3, cem_iterations=5, cem_elite=8,
-                              mppi_lambda=5.0)
+                              mppi_lambda=5.0, sampling=box)
     target = [4.0, 12.0]
     score = _quadratic(target)
     costs = {}
