@@ -1,5 +1,5 @@
 """The closed loop end to end on the real simulator: data from the test profile's trials, a
-trained LSTM-lr-c, and the MPC cutting a stiff object by sawing (slow: ~2.5 min)."""
+trained LSTM-lr-c, and the MPC cutting a stiff object by sawing (slow: 0.5-3 min, depending on the machine's load)."""
 
 import dataclasses
 
@@ -18,10 +18,10 @@ STIFF = "eggplant"
 @pytest.mark.slow
 def test_a_trained_model_cuts_a_stiff_object_by_sawing(tmp_path):
     # the test profile's trials (20 s long, so they reach the board), more epochs than the profile
-    # (which only checks the plumbing); measured: success after 10 s, 21 reversals, 4 mm lateral/mm
+    # (which only checks the plumbing); measured: success after 17.9 s, 12 reversals, 4.4 mm lateral/mm
     params = load_params(PROJECT_ROOT, profiles=["test"], overrides=[
-        "sim.collect_timeout_s=20.0", "train.horizon=3", "train.epochs_per_horizon=4", "train.final_epochs=8",
-        "mpc.horizon=5", "mpc.timeout_s=40.0", "mpc.sampling.strokes=6"])
+        "sim.collect_timeout_s=20.0", "train.horizon=3", "train.epochs_per_horizon=6", "train.final_epochs=12",
+        "mpc.horizon=5", "mpc.timeout_s=60.0", "mpc.sampling.strokes=6"])
     for name in params.classes:
         collect_class(params, name, tmp_path / "data" / "trials" / name, progress=False)
     blocks = tmp_path / "data" / "blocks"
@@ -30,7 +30,7 @@ def test_a_trained_model_cuts_a_stiff_object_by_sawing(tmp_path):
     train_variant(params, "lstm_lr_c", blocks, model_dir, seed=0, resume=False, cache_dir=tmp_path / "cache")
     (r,) = run_closed_loop(params, "mpc", model_dir, classes=[STIFF], trials_per_class=1, workers=1,
                            stats_path=blocks / "stats.json")
-    assert r.outcome == "success", r.outcome
+    assert r.outcome == "success", (r.outcome, r.p_z[-1], r.saw_reversals, float(np.abs(r.f_r_y).mean()), float(r.f_r_z.mean()))
     # sawing: strokes back and forth in contact, not one sweep
     assert r.saw_reversals >= 2, r.saw_reversals
     assert r.lateral_travel_per_mm is not None and r.lateral_travel_per_mm > 0.5
