@@ -233,22 +233,26 @@ mpc:
   mppi_lambda: 0.01           # MPPI temperature, in cost units
   oracle: false
   baseline_tracking: true
+  saw_hysteresis: 0.003      # m: a p_y reversal in contact counts after moving back this far (saw_reversals)
   cost:                      # SI units (m, N); scales explained in docs/mpc.md
     c_cut: 1.0e3
+    c_cut_linear: 30.0       # per m: linear in the height above the board, its gradient does not vanish there
     c_saw: 1.0e4
-    c_v: 1.0e-7
+    # c_v, effort: lowers the lateral force on soft classes (docs/mpc.md "How the defaults were chosen")
+    c_v: 1.0e-6
     d: 0.02
     eps: 0.005
   sampling:
     fy: [-15.0, 15.0]
-    fz: [0.0, 20.0]
+    fz: [0.0, 13.0]           # N: the most the arm holds at the torque limit (measured, docs/mpc.md "The force box")
     warm_start: true
     noise_std: [5.0, 5.0]
     per_block: false         # false: each candidate holds one f_r over the horizon (the paper's 25 inputs)
+    strokes: 0               # of the K candidates, this many are sawing strokes (f_y reverses once)
   push:                      # the constant-push baseline (stage mpc_push): f_r = (X stiffness, 0, F), Ka = mpc.ka
     forces: [4.0, 8.0, 12.0, 16.0, 20.0]   # N; the top of sampling.fz is added
 
 report:
   sawing_classes: [cake, eggplant]   # Fig. 4: a soft and a stiff class
-  stiff_classes: [eggplant, pepper, potato, lemon]   # push table: a constant push should fail on these
-  soft_classes: [cake, banana, cheese]               # ... and cut these
+  stiff_classes: [eggplant, pepper, potato, lemon]   # a constant push should fail here, sawing must pay
+  soft_classes: [cake, banana, cheese]               # some push cuts these; sawing should not pay

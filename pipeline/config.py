@@ -270,16 +270,18 @@ class ReportConfig:
 # --------------------------------------------------------------------------- mpc
 @dataclass
 class CostConfig:
-    """The paper's Appendix cost: c_cut max(0, p_z - p_table)^2 + c_saw max(0,|p_y - p_c| - d + eps)^2 + c_v |v|^2.
+    """The paper's Appendix cost plus a linear cut term: c_cut h^2 + c_cut_linear h
+    + c_saw max(0,|p_y - p_c| - d + eps)^2 + c_v |v|^2, h = max(0, p_z - p_table).
 
     SI units (m, N), position terms averaged over a block's M steps and summed over the H
-    blocks: c_cut 1e3 makes a decision 3 cm above the board cost ~5; c_v 1e-7 keeps the
-    effort a tie-breaker (<= 3e-4 per decision) so it never stops the descent (docs/mpc.md).
+    blocks; the linear term keeps the value of a millimetre of descent at the board, so the
+    effort weight c_v can matter (docs/mpc.md "How the defaults were chosen").
     """
 
     c_cut: float = _f(1.0e3, ge=0)
+    c_cut_linear: float = _f(30.0, ge=0)  # per m: the cut term's gradient near the board
     c_saw: float = _f(1.0e4, ge=0)
-    c_v: float = _f(1.0e-7, ge=0)
+    c_v: float = _f(1.0e-6, ge=0)
     d: float = _f(0.02, gt=0)  # sawing half-range around the centre (m) ...
     eps: float = _f(0.005, ge=0)  # ... minus this margin is free of cost
 
@@ -289,10 +291,11 @@ class SamplingConfig:
     """How candidate f_r sequences (Y, Z) are drawn."""
 
     fy: List[float] = _f(factory=lambda: [-15.0, 15.0], len=2)
-    fz: List[float] = _f(factory=lambda: [0.0, 20.0], len=2)
+    fz: List[float] = _f(factory=lambda: [0.0, 13.0], len=2)  # N: the arm's measured capacity (docs/mpc.md)
     warm_start: bool = True  # include the shifted previous best plan as a candidate
     noise_std: List[float] = _f(factory=lambda: [5.0, 5.0], len=2, ge=0)  # for cem/mppi
     per_block: bool = False  # False: a candidate holds one f_r over the horizon; True: one per block
+    strokes: int = _f(0, ge=0)  # candidates replaced by alternating-sign f_y sequences (one reversal)
 
 
 @dataclass
@@ -318,6 +321,7 @@ class MpcConfig:
     mppi_lambda: float = _f(0.01, gt=0)  # MPPI temperature, in cost units
     oracle: bool = False  # also run the simulator-scored planner (upper bound)
     baseline_tracking: bool = True  # also run the tracking controller with general gains
+    saw_hysteresis: float = _f(0.003, gt=0)  # m: a p_y reversal counts after moving this far back
     cost: CostConfig = field(default_factory=CostConfig)
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     push: PushConfig = field(default_factory=PushConfig)
@@ -403,10 +407,6 @@ def _check_rules(p: Params) -> None:
                 f"classes.{name}.size.width: {s.width[1]} m is not shorter than the blade "
                 f"(sim.knife_length = {p.sim.knife_length} m)"
             )
-    for key in ("stiff_classes", "soft_classes"):
-        for c in getattr(p.report, key):
-            if c not in p.classes:
-                raise ParamsError(f"report.{key}: '{c}' is not a key of classes")
     if not p.mpc.push.forces:
         raise ParamsError("mpc.push.forces: needs at least one force")
     seen = [n for n, c in p.classes.items() if c.split == "seen"]
@@ -454,6 +454,16 @@ def _check_rules(p: Params) -> None:
             raise ParamsError(f"mpc.sampling.{key}: min {lo} must be below max {hi}")
     if p.mpc.cost.eps >= p.mpc.cost.d:
         raise ParamsError(f"mpc.cost.eps: {p.mpc.cost.eps} must be below mpc.cost.d ({p.mpc.cost.d}), the free sawing band is d - eps")
+    for key in ("stiff_classes", "soft_classes"):
+        for c in getattr(p.report, key):
+            if c not in p.classes:
+                raise ParamsError(f"report.{key}: '{c}' is not a key of classes")
+    both = set(p.report.stiff_classes) & set(p.report.soft_classes)
+    if both:
+        raise ParamsError(f"report.soft_classes: {sorted(both)[0]} is also in report.stiff_classes")
+    if p.mpc.sampling.strokes > p.mpc.n_candidates - 1:
+        raise ParamsError(f"mpc.sampling.strokes: {p.mpc.sampling.strokes} leaves no uniform candidate "
+                          f"(mpc.n_candidates = {p.mpc.n_candidates})")
     if p.mpc.cem_elite > p.mpc.n_candidates:
         raise ParamsError(f"mpc.cem_elite: {p.mpc.cem_elite} exceeds mpc.n_candidates ({p.mpc.n_candidates})")
 

@@ -24,19 +24,19 @@ def params():
     return load_params(PROJECT_ROOT, profiles=["test"])
 
 
-def _result(cls, trial, outcome, cost, ttc, saw, n=20):
+def _result(cls, trial, outcome, cost, ttc, saw, n=20, reversals=0, travel=None):
     t = np.arange(n) * 0.005
     return TrialResult(
         class_name=cls, role="seen", trial=trial, seed=trial, size={}, controller="mpc", outcome=outcome,
         time_s=float(t[-1]), time_to_cut_s=ttc, mean_cost=cost, saw_amplitude_mm=saw, n_decisions=2,
-        decision_ms_median=1.0, wall_s=0.1, t=t, p_y=np.sin(t), p_z=0.05 - t, f_r_y=np.ones(n), f_r_z=2 * np.ones(n),
+        decision_ms_median=1.0, wall_s=0.1, saw_reversals=reversals, lateral_travel_per_mm=travel, t=t, p_y=np.sin(t), p_z=0.05 - t, f_r_y=np.ones(n), f_r_z=2 * np.ones(n),
     )
 
 
 def test_summarize_averages_successes_and_counts_failures():
     results = [
-        _result("cake", 0, "success", 2.0, 10.0, 1.0),
-        _result("cake", 1, "timeout", 99.0, None, 3.0),
+        _result("cake", 0, "success", 2.0, 10.0, 1.0, reversals=2, travel=1.5),
+        _result("cake", 1, "timeout", 99.0, None, 3.0, reversals=5),
         _result("eggplant", 0, "success", 4.0, 20.0, 5.0),
         _result("eggplant", 1, "torque_limit", 50.0, None, 7.0),
     ]
@@ -45,7 +45,8 @@ def test_summarize_averages_successes_and_counts_failures():
     for group in (m["overall"], *m["classes"].values()):
         assert set(group) == set(METRIC_KEYS)
     assert m["classes"]["cake"] == {"success_rate": 0.5, "mean_cost": 2.0, "time_to_cut_s": 10.0,
-                                    "saw_amplitude_mm": 2.0, "trials": 2}
+                                    "saw_amplitude_mm": 2.0, "saw_reversals": 3.5,
+                                    "lateral_travel_per_mm": 1.5, "trials": 2}
     assert m["overall"]["success_rate"] == 0.5 and m["overall"]["trials"] == 4
     assert m["overall"]["mean_cost"] == pytest.approx(3.0)
     assert m["overall"]["time_to_cut_s"] == pytest.approx(15.0)
@@ -171,3 +172,68 @@ def test_missing_inputs_are_named(params, tmp_path):
         run_closed_loop(params, "pid", None, classes=["cake"], trials_per_class=1)
     with pytest.raises(ValueError, match="mpc.oracle"):
         run_mpc_stage(params, "oracle", controller="oracle", root=tmp_path)
+
+
+def test_a_model_runs_once_per_training_seed_on_the_same_trials(params, tmp_path):
+    _, stats = _model_files(tmp_path, params)
+    for seed in (0, 1):
+        torch.manual_seed(seed + 10)
+        save_model(tmp_path / "models" / "duo" / f"seed{seed}", LSTMDynamics(block_size=params.preprocess.block_size),
+                   {"name": "duo", "label": "duo", "seed": seed, "history_blocks": params.preprocess.history_blocks})
+    short = dataclasses.replace(params, mpc=dataclasses.replace(params.mpc, timeout_s=0.3, trials_per_class=1),
+                                train=dataclasses.replace(params.train, seeds=[0, 1]),
+                                classes={k: params.classes[k] for k in ("cake", "eggplant")})
+    m = run_mpc_stage(short, "duo", root=tmp_path)
+    assert m["seeds"] == [0, 1] and set(m["per_seed"]) == {"seed0", "seed1"}
+    for c in ("cake", "eggplant"):
+        per = [m["per_seed"][f"seed{s}"]["classes"][c] for s in (0, 1)]
+        got = m["classes"][c]
+        assert got["saw_amplitude_mm"] == pytest.approx(np.mean([p["saw_amplitude_mm"] for p in per]))
+        assert got["saw_amplitude_mm_std"] == pytest.approx(np.std([p["saw_amplitude_mm"] for p in per], ddof=1))
+        assert got["trials"] == 1
+    trials = json.loads((tmp_path / "plots" / "mpc" / "duo" / "trials.json").read_text())
+    by_seed = {s: [(t["class_name"], t["seed"], t["size"]) for t in trials if t["model_seed"] == s] for s in (0, 1)}
+    assert by_seed[0] == by_seed[1] and len(by_seed[0]) == 2  # the same trials for every seed
+    with pytest.raises(FileNotFoundError, match=r"train.seeds \[2\]"):
+        run_mpc_stage(dataclasses.replace(short, train=dataclasses.replace(params.train, seeds=[0, 2])), "duo",
+                      root=tmp_path)
+
+
+def test_damping_law_mpc_runs_the_same_trials_without_a_model(params, tmp_path):
+    _, stats = _model_files(tmp_path, params)
+    short = dataclasses.replace(params, mpc=dataclasses.replace(params.mpc, timeout_s=0.5))
+    (r,) = run_closed_loop(short, "damping_law", None, classes=["eggplant"], trials_per_class=1, workers=1,
+                           stats_path=stats)
+    spec = plan_trials(short, ["eggplant"], 1)[0]
+    assert r.controller == "damping_law" and r.seed == spec.seed and r.size == spec.size
+    assert r.n_decisions == -(-len(r.t) // params.preprocess.block_size)
+    # the law: descent grows with f_r.z and nothing rewards lateral force, so it pushes down hard
+    assert r.f_r_z.mean() > 0.8 * params.mpc.sampling.fz[1] and r.p_z[-1] < r.p_z[0]
+
+
+def _hold(params, force, seconds=3.0):
+    """Press f_r,z = force through the damping law on an uncuttable eggplant; the outcome."""
+    from pipeline.control.damping import damping_command
+    from pipeline.sim.env import CuttingEnv
+
+    cls0 = params.classes["eggplant"]
+    cls = dataclasses.replace(cls0, material=dataclasses.replace(cls0.material, flesh_toughness=1e6,
+                                                                 skin_toughness=1e6))
+    size = {k: float(np.mean(v)) for k, v in dataclasses.asdict(cls.size).items()}
+    ka = np.full(3, params.mpc.ka)
+    with CuttingEnv(params.sim) as env:
+        obs = env.reset("probe", cls, size, 0, timeout_s=seconds + 1.0)
+        for _ in range(int(seconds * params.sim.control_hz)):
+            obs = env.step(damping_command(obs.f_s, np.array([0.0, 0.0, force]), ka))
+            if obs.done:
+                return obs.outcome
+    return "holding"
+
+
+@pytest.mark.slow
+def test_the_force_box_top_is_what_the_arm_can_hold():
+    """docs/mpc.md "The force box": the top of mpc.sampling.fz is held, 1 N more is not."""
+    params = load_params(PROJECT_ROOT)
+    top = params.mpc.sampling.fz[1]
+    assert _hold(params, top) == "holding"
+    assert _hold(params, top + 1.0) == "torque_limit"
