@@ -5,14 +5,23 @@ Writes data/ranking/states.npz and data/ranking/summary.json.
 """
 
 import logging
+import sys
 from pathlib import Path
 
 from pipeline.config import load_params
+from pipeline.errors import ArgumentParser, cli
 from pipeline.evaluation.ranking import build_states, write_states_summary
 
-if __name__ == "__main__":
+
+@cli
+def main() -> None:
+    ArgumentParser(description=__doc__).parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     params = load_params()
     states = build_states(params, Path("data/trials"), progress=True)
     states.save(Path("data/ranking/states.npz"))
     write_states_summary(states, Path("data/ranking/summary.json"))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -41,7 +41,7 @@ def _cases(good: Path, bad: Path) -> Dict[str, Tuple[List[str], Path, str]]:
         # a bad params.yaml: the line names the dotted key
         **{f"params-{s}": (_stage(s, *a), bad, BAD_KEY) for s, a in (
             ("collect", ["cake"]), ("preprocess", []), ("train", ["rnn"]), ("evaluate", ["rnn"]),
-            ("mpc", ["rnn"]), ("report", []))},
+            ("mpc", ["rnn"]), ("ranking", []), ("report", []))},
         "params-sim": (_module("pipeline.sim", "trial", "--object", "cake", "--root", str(bad)), bad, BAD_KEY),
         "params-tune": (_module("pipeline.tune", "train", "--model", "rnn", "--root", str(bad)), bad, BAD_KEY),
         "params-bench": (_module("pipeline.bench", "sim", "--set", "sim.substeps=0"), good, BAD_KEY),
@@ -61,10 +61,11 @@ def _cases(good: Path, bad: Path) -> Dict[str, Tuple[List[str], Path, str]]:
         "arg-collect": (_stage("collect", "durian"), good, f"error: classes.durian: no such class (known: {classes})"),
         "arg-train": (_stage("train", "gru"), good, f"error: models.gru: no such model variant (have {models})"),
         "arg-evaluate": (_stage("evaluate", "--baseline", "oracle"), good,
-                         "error: evaluate.py: argument --baseline: invalid choice: 'oracle' (choose from 'const_velocity')"),
+                         "error: evaluate.py: argument --baseline: invalid choice: 'oracle' (choose from 'const_velocity', 'damping_law')"),
         "arg-mpc": (_stage("mpc", "gru"), good, f"error: mpc.py: models.gru: no such model variant (known: {models})"),
         "arg-preprocess": (_stage("preprocess", "--fast"), good, "error: preprocess.py: unrecognized arguments: --fast"),
         "arg-report": (_stage("report", "extra"), good, "error: report.py: unrecognized arguments: extra"),
+        "arg-ranking": (_stage("ranking", "extra"), good, "error: ranking.py: unrecognized arguments: extra"),
         "arg-sim": (_module("pipeline.sim", "trial", "--object", "durian", "--root", str(good)), good,
                     f"error: classes.durian: no such class (have {classes})"),
         "arg-tune": (_module("pipeline.tune", "train", "--model", "gru", "--root", str(good)), good,
@@ -91,9 +92,10 @@ def dirs(tmp_path_factory):
 
 
 CASE_NAMES = [
-    *(f"params-{s}" for s in ("collect", "preprocess", "train", "evaluate", "mpc", "report", "sim", "tune", "bench")),
+    *(f"params-{s}" for s in ("collect", "preprocess", "train", "evaluate", "mpc", "ranking", "report", "sim", "tune",
+                                     "bench")),
     *(f"missing-{s}" for s in ("preprocess", "train", "evaluate", "mpc", "recordings", "tune")),
-    *(f"arg-{s}" for s in ("collect", "train", "evaluate", "mpc", "preprocess", "report", "sim", "tune", "bench",
+    *(f"arg-{s}" for s in ("collect", "train", "evaluate", "mpc", "preprocess", "report", "ranking", "sim", "tune", "bench",
                            "recordings")),
 ]
 # run as real subprocesses too (the others run the same entry point in this process: faster)
