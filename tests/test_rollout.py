@@ -112,3 +112,49 @@ def test_bad_shapes_raise(history_shape, future_shape, match):
     model = build_model("lstm", M)
     with pytest.raises(ValueError, match=match):
         rollout(model, torch.zeros(history_shape), torch.zeros(future_shape))
+
+
+def _autograd_and_fast(model, history, future):
+    """The rollout with autograd (the training path) and without (the fast path)."""
+    with torch.enable_grad():
+        ref = rollout(model, history, future).detach()
+    with torch.inference_mode():
+        fast = rollout(model, history, future)
+    return ref, fast
+
+
+@pytest.mark.parametrize("arch", ["lstm", "rnn"])
+@pytest.mark.parametrize("B, K, L, H", [(1, 6, 4, 5), (3, 3, 3, 4), (1, 1, 1, 1), (2, 2, 1, 3), (1, 5, 2, 1)])
+def test_fast_path_equals_autograd_path(arch, B, K, L, H):
+    torch.manual_seed(3)
+    model = build_model(arch, M)
+    history, future = _inputs(B=B, L=L, K=K, H=H, seed=4)
+    ref, fast = _autograd_and_fast(model, history, future)
+    assert fast.shape == ref.shape == (K, H, M, 3)
+    torch.testing.assert_close(fast, ref, rtol=0, atol=2e-6)
+    # a force held over each block (expanded over M, as the MPC's candidates) takes the
+    # summed-weights branch and still computes the same function
+    held = future[:, :, :1].expand(K, H, M, 3)
+    ref, fast = _autograd_and_fast(model, history, held)
+    torch.testing.assert_close(fast, ref, rtol=0, atol=2e-6)
+    with torch.no_grad():
+        torch.testing.assert_close(rollout(model, history, held), ref, rtol=0, atol=2e-6)
+
+
+@pytest.mark.parametrize("arch", ["lstm", "rnn"])
+def test_fast_path_follows_weight_and_history_changes(arch):
+    torch.manual_seed(5)
+    model = build_model(arch, M)
+    history, future = _inputs(B=1, L=3, K=4, H=3, seed=6)
+    _, before = _autograd_and_fast(model, history, future)
+    with torch.no_grad():  # an optimiser step: in place
+        for p in model.parameters():
+            p.add_(0.05)
+    ref, fast = _autograd_and_fast(model, history, future)
+    assert not torch.allclose(fast, before)
+    torch.testing.assert_close(fast, ref, rtol=0, atol=2e-6)
+    # the encoded history is reused only for the very same, unchanged history tensor
+    history[0, 0, 0, 0] += 1.0
+    ref2, fast2 = _autograd_and_fast(model, history, future)
+    assert not torch.allclose(ref2, ref)
+    torch.testing.assert_close(fast2, ref2, rtol=0, atol=2e-6)

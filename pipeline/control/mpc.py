@@ -82,11 +82,11 @@ class ModelScorer:
         """``K x H x 2`` candidates (N) -> ``K x H x M x 3`` normalised reference forces."""
         K, H, _ = candidates.shape
         if self._future is None or self._future.shape[:2] != (K, H):
-            self._future = torch.empty(K, H, self.M, 3)
-        f = self._future
+            self._future = torch.empty(K, H, 1, 3)
+        f = self._future  # one f_r per block, expanded over its M steps (the rollout uses that)
         f[..., 0] = (self.f_r_x - self.fr_mean[0]) / self.fr_std[0]
-        f[..., 1:] = ((candidates - self.fr_mean[1:]) / self.fr_std[1:]).unsqueeze(2)
-        return f
+        f[..., 0, 1:] = (candidates - self.fr_mean[1:]) / self.fr_std[1:]
+        return f.expand(K, H, self.M, 3)
 
     def __call__(self, candidates: torch.Tensor) -> torch.Tensor:
         """``K x H x 2`` candidate forces (N) -> ``K`` costs."""

@@ -9,7 +9,7 @@ its own predictions back one block at a time.
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import torch
 from torch import nn
@@ -18,6 +18,8 @@ from pipeline.data.blocks import N_FEATURES
 
 # Recurrent state: a tensor (nn.RNN) or a tuple of tensors (nn.LSTM), batch on dim 1.
 State = Any
+# The inference fast path's state: per layer a tuple of feature-major tensors ``hidden x B``.
+FastState = List[Tuple[torch.Tensor, ...]]
 
 
 class BlockDynamics(nn.Module):
@@ -61,3 +63,33 @@ class BlockDynamics(nn.Module):
         if isinstance(state, torch.Tensor):
             return state.expand(state.shape[0], batch, *state.shape[2:]).contiguous()
         return type(state)(BlockDynamics.expand_state(s, batch) for s in state)
+
+    # ------------------------------------------------------------------ inference fast path
+    # Optional (see pipeline.models.rollout): a model that implements these four gets the
+    # rollout's no-grad fast path; the math is the model's forward, regrouped.
+    def fast_layers(self) -> Optional[Tuple[nn.Linear, nn.Linear]]:
+        """``(first, last)``: the linear layer on the ``9M`` block input and the linear
+        layer that outputs the ``3M`` displacements, with ``forward(x) = last(core(first(x)))``;
+        ``None`` when the model has no fast step (the rollout then calls :meth:`forward`)."""
+        return None
+
+    def fast_weights(self) -> Any:
+        """The weights :meth:`fast_step` needs, prepared once (transposed, gates reordered);
+        the rollout rebuilds them when a parameter changes."""
+        raise NotImplementedError
+
+    def fast_state(self, state: State, batch: int) -> FastState:
+        """:meth:`forward`'s recurrent state (``None``: zeros of ``batch`` rows) as the
+        fast step's feature-major state, per layer ``hidden x B``."""
+        raise NotImplementedError
+
+    def fast_step(self, weights: Any, a: torch.Tensor, state: FastState) -> Tuple[torch.Tensor, FastState]:
+        """One block of ``core``, feature-major: ``a: D x K`` the first layer's output
+        (before its activation) -> ``(u: E x K`` the last layer's input, the new state).
+        A state of batch 1 broadcasts against ``K``."""
+        raise NotImplementedError
+
+
+def linear_params(layers: Sequence[nn.Linear]) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+    """``(W: out x in, b: out x 1)`` of each layer, detached, for feature-major ``addmm(b, W, x)``."""
+    return [(lin.weight.detach(), lin.bias.detach().unsqueeze(1)) for lin in layers]

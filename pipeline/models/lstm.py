@@ -8,7 +8,7 @@ from typing import Dict, List, Optional, Tuple
 import torch
 from torch import nn
 
-from pipeline.models.base import BlockDynamics, State
+from pipeline.models.base import BlockDynamics, FastState, State
 
 
 class LSTMDynamics(BlockDynamics):
@@ -54,6 +54,46 @@ class LSTMDynamics(BlockDynamics):
             cs.append(c)
             inp = h
         return inp, (torch.stack(hs), torch.stack(cs))
+
+    # ------------------------------------------------------------------ inference fast path
+    def fast_layers(self) -> Tuple[nn.Linear, nn.Linear]:
+        return self.input_layer, self.output_layer
+
+    def fast_weights(self) -> List[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Per layer ``(W_ih: 4H x in, W_hh: 4H x H, b_ih + b_hh: 4H x 1)``, the gate rows
+        reordered from ``nn.LSTM``'s (i, f, g, o) to (i, f, o, g): the three sigmoid gates
+        are then one contiguous block of rows."""
+        n = self.hidden_size
+        order = torch.cat([torch.arange(0, 2 * n), torch.arange(3 * n, 4 * n), torch.arange(2 * n, 3 * n)])
+        cells = []
+        for layer in range(self.num_layers):
+            w_ih, w_hh, b_ih, b_hh = (
+                getattr(self.lstm, f"{name}_l{layer}").detach()
+                for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
+            )
+            cells.append((w_ih[order].contiguous(), w_hh[order].contiguous(), (b_ih + b_hh)[order].unsqueeze(1)))
+        return cells
+
+    def fast_state(self, state: State, batch: int) -> FastState:
+        if state is None:
+            z = self.input_layer.weight.new_zeros(self.hidden_size, batch)
+            return [(z, z)] * self.num_layers
+        h, c = state  # layers x B x H each
+        return [(h[layer].t(), c[layer].t()) for layer in range(self.num_layers)]
+
+    def fast_step(self, weights, a: torch.Tensor, state: FastState) -> Tuple[torch.Tensor, FastState]:
+        """``tanh`` then the stacked LSTM cells, feature-major (``a: 9M x K``, state ``H x B``):
+        ``nn.LSTM``'s cell equations with the gates computed as ``W_ih x + W_hh h + b``."""
+        n = self.hidden_size
+        x = torch.tanh(a)
+        new: FastState = []
+        for (w_ih, w_hh, b), (h, c) in zip(weights, state):
+            gates = torch.addmm(torch.addmm(b, w_hh, h), w_ih, x)  # 4H x K, rows (i, f, o, g)
+            sig = gates[: 3 * n].sigmoid_()
+            c = torch.mul(sig[n : 2 * n], c).addcmul_(sig[:n], gates[3 * n :].tanh_())
+            x = torch.tanh(c).mul_(sig[2 * n :])
+            new.append((x, c))
+        return x, new
 
     def sizes(self) -> Dict[str, int]:
         return {"hidden_size": self.hidden_size, "num_layers": self.num_layers}

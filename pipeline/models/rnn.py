@@ -15,7 +15,7 @@ from typing import Dict, List, Optional, Tuple
 import torch
 from torch import nn
 
-from pipeline.models.base import BlockDynamics, State
+from pipeline.models.base import BlockDynamics, FastState, State, linear_params
 
 
 def _mlp(sizes: List[int], last_activation: bool) -> nn.Sequential:
@@ -64,6 +64,43 @@ class RNNDynamics(BlockDynamics):
             )
             hs.append(inp)
         return inp, torch.stack(hs)
+
+    # ------------------------------------------------------------------ inference fast path
+    def fast_layers(self) -> Tuple[nn.Linear, nn.Linear]:
+        return self.encoder[0], self.decoder[-1]
+
+    def fast_weights(self) -> Dict[str, list]:
+        """The inner encoder and decoder layers ``(W, b: out x 1)`` and per recurrent layer
+        ``(W_ih, W_hh, b_ih + b_hh: H x 1)``."""
+        linears = [m for m in list(self.encoder)[1:] if isinstance(m, nn.Linear)]
+        cells = []
+        for layer in range(self.num_layers):
+            w_ih, w_hh, b_ih, b_hh = (
+                getattr(self.rnn, f"{name}_l{layer}").detach()
+                for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
+            )
+            cells.append((w_ih, w_hh, (b_ih + b_hh).unsqueeze(1)))
+        dec = [m for m in list(self.decoder)[:-1] if isinstance(m, nn.Linear)]
+        return {"encoder": linear_params(linears), "cells": cells, "decoder": linear_params(dec)}
+
+    def fast_state(self, state: State, batch: int) -> FastState:
+        if state is None:
+            return [(self.encoder[0].weight.new_zeros(self.hidden_size, batch),)] * self.num_layers
+        return [(state[layer].t(),) for layer in range(self.num_layers)]
+
+    def fast_step(self, weights, a: torch.Tensor, state: FastState) -> Tuple[torch.Tensor, FastState]:
+        """The encoder after its first layer, the tanh cells and the decoder before its last
+        layer, feature-major (``a: 9M x K``, state ``H x B``)."""
+        x = torch.tanh(a)
+        for w, b in weights["encoder"]:
+            x = torch.addmm(b, w, x).tanh_()
+        new: FastState = []
+        for (w_ih, w_hh, b), (h,) in zip(weights["cells"], state):
+            x = torch.addmm(torch.addmm(b, w_hh, h), w_ih, x).tanh_()
+            new.append((x,))
+        for w, b in weights["decoder"]:
+            x = torch.addmm(b, w, x).tanh_()
+        return x, new
 
     def sizes(self) -> Dict[str, int]:
         return {"hidden_size": self.hidden_size, "num_layers": self.num_layers}

@@ -10,14 +10,35 @@ Unknown future force: at decision time the sensed force of the predicted blocks 
 known, so the future ``f_s`` is **held at the last measured block's values** (the last
 history block, all its M steps) for every predicted block -- the same choice in training,
 evaluation and the MPC, so the models learn exactly the input they are used with.
+
+Inference fast path: without autograd (``torch.no_grad()`` / ``torch.inference_mode()``:
+validation, evaluation, the MPC) and for a model that implements the fast step
+(:meth:`BlockDynamics.fast_layers`, both of the paper's archs), the same function is
+computed regrouped, feature-major (``features x K``, so the gate slices are contiguous):
+
+- the first layer ``W x + b`` is split by the input's column groups,
+  ``W_dp Δp + W_fs f_s + W_fr f_r + b``; the held ``f_s`` part is computed once and the
+  ``f_r`` part of all ``H`` blocks in one batched product;
+- the fed-back ``Δp̂ = W_out u + b_out`` enters through the fused ``(W_dp W_out) u + W_dp b_out``,
+  so a step needs no concatenation and no ``9M x 9M`` product;
+- the recurrent cells run on pre-transposed weights (the model's :meth:`fast_step`);
+- the history's state of a batch-1 history is kept for the next call with the same
+  history tensor (the CEM's iterations score one history several times).
+
+It agrees with the autograd path to float rounding (``tests/test_rollout.py`` compares
+them for both archs and every branch); training's gradients always take the autograd path.
 """
 
 from __future__ import annotations
 
+import weakref
+from dataclasses import dataclass
+from typing import Any, List, Optional, Tuple
+
 import torch
 
-from pipeline.data.blocks import FEATURES
-from pipeline.models.base import BlockDynamics
+from pipeline.data.blocks import FEATURES, N_FEATURES
+from pipeline.models.base import BlockDynamics, FastState
 
 _DP, _FS, _FR = FEATURES["dp"], FEATURES["f_s"], FEATURES["f_r"]
 
@@ -32,7 +53,8 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
             ``B`` may be 1 and is then broadcast against the ``K`` of ``future_f_r``
             (the history is run once, its recurrent state shared by the K candidates).
         future_f_r: ``K x H x M x 3`` normalised reference forces of the predicted blocks
-            (``K == B`` or ``B == 1``).
+            (``K == B`` or ``B == 1``); when it is a ``K x H x 1 x 3`` tensor expanded
+            over M (stride 0, a force held over each block) the fast path uses that.
 
     Returns:
         ``K x H x M x 3`` normalised predicted displacements ``Δp̂`` of the H blocks.
@@ -53,6 +75,8 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
     if L < 1 or H < 1:
         raise ValueError(f"rollout: need L >= 1 and H >= 1, got L={L}, H={H}")
     future_f_r = future_f_r.to(history.dtype)
+    if not torch.is_grad_enabled() and model.fast_layers() is not None:
+        return _rollout_fast(model, history, future_f_r)
 
     last = history[:, -1]  # B x M x 9
     dp, f_s = last[..., _DP], last[..., _FS]  # B x M x 3 each: the held f_s
@@ -82,3 +106,117 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
         y, state = model(x, state)
         preds.append(y)
     return torch.cat(preds, dim=1).reshape(K, H, M, 3)
+
+
+@dataclass
+class _FastWeights:
+    """The rollout's regrouped weights (feature-major; ``D`` the first layer's width, ``E``
+    the last layer's input width)."""
+
+    params: List[torch.Tensor]  # the model's parameters they were built from
+    key: Tuple[Any, ...]  # (data_ptr, version) of each
+    w_first: torch.Tensor  # D x 9M: the first layer
+    b_first: torch.Tensor  # D x 1: its bias
+    w_dp: torch.Tensor  # D x 3M: its Δp columns
+    w_fs: torch.Tensor  # D x 3M: its f_s columns
+    w_fr: torch.Tensor  # D x 3M: its f_r columns
+    w_fr_block: torch.Tensor  # D x 3: the f_r columns summed over the block's M steps
+    b_in: torch.Tensor  # D x 1: its bias + W_dp b_out
+    w_fb: torch.Tensor  # D x E: W_dp W_out, the fed-back prediction
+    w_out_t: torch.Tensor  # E x 3M: the last layer, transposed
+    b_out: torch.Tensor  # 3M: its bias
+    core: Any  # the model's fast_weights()
+
+
+_WEIGHTS: "weakref.WeakKeyDictionary[BlockDynamics, _FastWeights]" = weakref.WeakKeyDictionary()
+# the last batch-1 history encoded: (its weights, the history tensor, a copy of it, its fast state)
+_HISTORY: Optional[Tuple["_FastWeights", torch.Tensor, torch.Tensor, FastState]] = None
+
+
+def _weights_key(params: List[torch.Tensor]) -> Optional[Tuple[Any, ...]]:
+    try:
+        return tuple((p.data_ptr(), p._version) for p in params)
+    except RuntimeError:  # parameters created under inference_mode have no version counter
+        return None
+
+
+def _fast_weights(model: BlockDynamics) -> _FastWeights:
+    """The model's regrouped weights, rebuilt when a parameter changed (an optimiser step,
+    ``load_state_dict``)."""
+    cached = _WEIGHTS.get(model)
+    if cached is not None:
+        key = _weights_key(cached.params)
+        if key is not None and key == cached.key:
+            return cached
+    params = list(model.parameters())
+    key = _weights_key(params)
+    first, last = model.fast_layers()
+    M = model.block_size
+    w = first.weight.detach().reshape(first.out_features, M, N_FEATURES)
+    w_dp, w_fs, w_fr = (w[:, :, part].reshape(first.out_features, 3 * M).contiguous() for part in (_DP, _FS, _FR))
+    w_out, b_out = last.weight.detach(), last.bias.detach()
+    fw = _FastWeights(
+        params=params, key=key or (),
+        w_first=first.weight.detach(), b_first=first.bias.detach().unsqueeze(1),
+        w_dp=w_dp, w_fs=w_fs, w_fr=w_fr, w_fr_block=w[:, :, _FR].sum(dim=1),
+        b_in=(first.bias.detach() + w_dp @ b_out).unsqueeze(1),
+        w_fb=w_dp @ w_out,
+        w_out_t=w_out.t().contiguous(), b_out=b_out,
+        core=model.fast_weights(),
+    )
+    if key is not None:
+        _WEIGHTS[model] = fw
+    return fw
+
+
+def _history_state(model: BlockDynamics, fw: "_FastWeights", history: torch.Tensor) -> FastState:
+    """The recurrent state after the history blocks ``0..L-2`` (``B x L x M x 9``, block
+    ``i`` paired with block ``i+1``'s ``f_r``), feature-major, by the model's fast step."""
+    global _HISTORY
+    B, L, M, _ = history.shape
+    state = model.fast_state(None, B)
+    if L == 1:
+        return state
+    if B == 1 and _HISTORY is not None:
+        weights, tensor, copy, cached = _HISTORY
+        if weights is fw and tensor is history and torch.equal(copy, history):
+            return cached
+    past = torch.cat([history[:, :-1, :, :6], history[:, 1:, :, _FR]], dim=-1)  # B x (L-1) x M x 9
+    x_t = past.transpose(0, 1).reshape((L - 1) * B, N_FEATURES * M).t()  # 9M x ((L-1) B), block-major
+    a_all = torch.addmm(fw.b_first, fw.w_first, x_t)  # D x ((L-1) B)
+    for i in range(L - 1):
+        _, state = model.fast_step(fw.core, a_all[:, i * B : (i + 1) * B], state)
+    if B == 1:
+        _HISTORY = (fw, history, history.clone(), state)
+    return state
+
+
+def _rollout_fast(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
+    """:func:`rollout` without autograd, regrouped (module docstring); same arguments and result."""
+    B, L, M, _ = history.shape
+    K, H = future_f_r.shape[0], future_f_r.shape[1]
+    fw = _fast_weights(model)
+    state = _history_state(model, fw, history)
+    last = history[:, -1]  # B x M x 9
+    dp_t = last[..., _DP].reshape(B, 3 * M).t()  # 3M x B
+    fs_t = last[..., _FS].reshape(B, 3 * M).t()  # 3M x B: the held f_s
+    held = torch.addmm(fw.b_in, fw.w_fs, fs_t)  # D x B
+    if future_f_r.stride(2) == 0:
+        # f_r held over each block (an expanded K x H x 1 x 3, the MPC's candidates): the
+        # M steps share their f_r, so the first layer sees Σ_m W_fr[m] f_r
+        fr_t = future_f_r[:, :, 0].transpose(0, 1).reshape(H * K, 3).t()  # 3 x (H K), block-major
+        pre = torch.mm(fw.w_fr_block, fr_t)
+    else:
+        fr_t = future_f_r.transpose(0, 1).reshape(H * K, 3 * M).t()  # 3M x (H K), block-major
+        pre = torch.mm(fw.w_fr, fr_t)
+    pre = pre.view(-1, H, K).add_(held.unsqueeze(1))  # D x H x K
+    # block 0 is fed the measured Δp: W_dp Δp = W_dp (Δp - b_out) + W_dp b_out (in b_in)
+    a = pre[:, 0] + fw.w_dp @ (dp_t - fw.b_out.unsqueeze(1))  # D x K
+    us = []
+    for h in range(H):
+        if h:
+            a = torch.addmm(pre[:, h], fw.w_fb, u)
+        u, state = model.fast_step(fw.core, a, state)  # E x K
+        us.append(u)
+    u_all = torch.stack(us).permute(2, 0, 1).reshape(K * H, -1)  # (K H) x E
+    return torch.addmm(fw.b_out, u_all, fw.w_out_t).reshape(K, H, M, 3)
