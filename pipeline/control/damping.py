@@ -34,7 +34,7 @@ def reference_force(p: ArrayLike, p_d: ArrayLike, dp_d: ArrayLike, kp: ArrayLike
     Returns ``... x 3`` forces (N).
     """
     ka = np.asarray(ka, dtype=float)
-    if np.any(ka <= 0):
+    if (ka <= 0).any():  # the method: np.any's dispatch costs more than this whole function
         raise ValueError(f"ka: the admittance gains must be > 0, got {ka}")
     e = np.asarray(p, dtype=float) - np.asarray(p_d, dtype=float)
     return (np.asarray(kp, dtype=float) * e - np.asarray(dp_d, dtype=float)) / ka

@@ -148,12 +148,16 @@ class CuttingEnv:
 
     # ------------------------------------------------------------------ stepping
     def _read_joints(self) -> None:
+        """One ``getJointStates`` (7 arm joints + the sensed knife joint) and one
+        ``getLinkState`` per control step (positional arguments: pybullet's keyword parsing
+        costs as much as the call)."""
         robot = self.robot
-        states = pb.getJointStates(robot.body, robot.state_joints, physicsClientId=self.world.client)
+        c = self.world.client
+        states = pb.getJointStates(robot.body, robot.state_joints, c)
         self._q = [s[0] for s in states[:7]]
         self._torques = [s[3] for s in states[:7]]
         self._reaction = states[7][2]
-        self._edge = robot.edge_state()
+        self._edge = pb.getLinkState(robot.body, robot.knife_link, 1, 1, c)[4:7]  # = robot.edge_state()
 
     def step(self, u: np.ndarray) -> Observation:
         """One control period with the Cartesian velocity command ``u`` (3,) m/s, world frame."""
@@ -165,18 +169,17 @@ class CuttingEnv:
         if not (math.isfinite(ux) and math.isfinite(uy) and math.isfinite(uz)):
             return self._finish("non_finite")
         robot.command(robot.joint_velocities(self._q, (ux, uy, uz), self._edge[1]))
-        pos, _, vel = self._edge
-        x, y, z = pos
-        vy, vz = vel[1], vel[2]
+        (x, y, z), _, (vx, vy, vz) = self._edge
         body, link, weight, h = robot.body, robot.knife_link, self._weight, self._dt_phys
+        apply_force, step_physics, frame = pb.applyExternalForce, pb.stepSimulation, pb.WORLD_FRAME
         for k in range(self.substeps):
             if k:
                 # Within a control step the motors hold the joint velocities: the edge moves
                 # on at the velocity read at the step's start (saves a query per sub-step).
-                x, y, z = x + vel[0] * h, y + vy * h, z + vz * h
+                x, y, z = x + vx * h, y + vy * h, z + vz * h
             fy, fz = law(y, z, vy, vz)
-            pb.applyExternalForce(body, link, (0.0, fy, fz + weight), (x, y, z), pb.WORLD_FRAME, physicsClientId=c)
-            pb.stepSimulation(physicsClientId=c)
+            apply_force(body, link, (0.0, fy, fz + weight), (x, y, z), frame, c)
+            step_physics(c)
         self._read_joints()
         self._t += self.dt
         self._steps += 1
@@ -187,10 +190,8 @@ class CuttingEnv:
         f = self.sensor.read(self._reaction, self._edge[1])
         ratio = 0.0
         if self._steps:
-            for t, i in zip(self._torques, self.robot.inv_limits):
-                r = t * i if t >= 0.0 else -t * i
-                if r > ratio:
-                    ratio = r
+            # max |tau| / limit over the arm joints
+            ratio = max(0.0, *(t * i if t >= 0.0 else -t * i for t, i in zip(self._torques, self.robot.inv_limits)))
         if self._steps and not self._done:
             # One sum is non-finite iff a term is (inf - inf gives nan, still non-finite).
             if not math.isfinite(p[0] + p[1] + p[2] + f[0] + f[1] + f[2] + ratio):

@@ -149,11 +149,11 @@ class Robot:
         """
         if self._refresh <= 0 or self._pinv is None:
             jl, ja = pb.calculateJacobian(self.body, self.knife_link, self.edge_from_com, list(q),
-                                          self._zeros, self._zeros, physicsClientId=self.client)
+                                          self._zeros, self._zeros, self.client)
             J = np.array(jl + ja)  # 6 x 7
             A = J @ J.T
-            A[np.diag_indices(6)] += DLS_DAMPING
-            self._pinv = np.linalg.solve(A, J).T  # 7 x 6, J^T A^-1 (A symmetric)
+            A.flat[::7] += DLS_DAMPING  # the diagonal
+            self._pinv = _solve(A, J).T  # 7 x 6, J^T A^-1 (A symmetric)
             self._refresh = JACOBIAN_REFRESH
         self._refresh -= 1
         wx, wy, wz = orientation_error(orientation, CUTTING_ORIENTATION)
@@ -170,6 +170,18 @@ class Robot:
         pb.setJointMotorControlArray(self.body, self.arm_joints, pb.VELOCITY_CONTROL,
                                      targetVelocities=dq, forces=self.torque_limits,
                                      physicsClientId=self.client)
+
+
+try:  # numpy's LAPACK gufunc behind np.linalg.solve (private: fall back to the public call)
+    from numpy.linalg import _umath_linalg
+
+    def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``np.linalg.solve(a, b)`` for the damped, positive definite ``J J^T + lambda^2 I``:
+        the same LAPACK routine and result without the wrapper's checks and error-state
+        handling, which cost twice the solve at this size."""
+        return _umath_linalg.solve(a, b, signature="dd->d")
+except ImportError:  # pragma: no cover
+    _solve = np.linalg.solve
 
 
 def orientation_error(q: Sequence[float], q_des: Sequence[float]) -> Tuple[float, float, float]:
