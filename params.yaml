@@ -33,6 +33,7 @@ collect:
   test_ka: [0.002, 0.003, 0.005]   # test split: test_repetitions x these Ka values per class
   train_trials: 34
   val_trials: 15
+  workers: 2                 # processes running a class's trials (pipeline/parallel.py); outputs do not depend on it
   gain_mix: {object: 0.4, class: 0.4, general: 0.2}
   general_gains:             # "parameters that could accommodate all the classes"
     kp: [2.0, 2.0, 2.0]

@@ -160,6 +160,7 @@ class CollectConfig:
     # expected totals (DESIGN §5); the per-class counts must add up to these
     train_trials: int = _f(34, ge=0)
     val_trials: int = _f(15, ge=0)
+    workers: int = _f(2, ge=1)  # processes running a class's trials (the files do not depend on it)
 
 
 # --------------------------------------------------------------------------- preprocess

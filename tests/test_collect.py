@@ -1,5 +1,7 @@
 """The collect stage: the paper's trial mix, per-class independence, determinism, atomic files."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -49,14 +51,17 @@ def test_unknown_class_is_refused(params):
 
 
 def test_collect_is_deterministic_and_complete(params, tmp_path):
-    a = collect_class(params, "cake", tmp_path / "a", progress=False)
-    b = collect_class(params, "cake", tmp_path / "b", progress=False)
+    one = dataclasses.replace(params, collect=dataclasses.replace(params.collect, workers=1))
+    two = dataclasses.replace(params, collect=dataclasses.replace(params.collect, workers=2))
+    a = collect_class(one, "cake", tmp_path / "a", progress=False)
+    b = collect_class(two, "cake", tmp_path / "b", progress=False)  # the same files from 2 processes
+    assert (tmp_path / "a" / "index.json").read_text() == (tmp_path / "b" / "index.json").read_text()
     assert [x.name for x in a] == [x.name for x in b] == [
         f"{s.trial_id}.npz" for s in plan_class_trials(params, "cake")]
     for pa, pb in zip(a, b):
         ta, tb = load_trial(pa), load_trial(pb)
         for key in ("t", "p", "f_s", "f_r", "p_d"):
-            np.testing.assert_array_equal(getattr(ta, key), getattr(tb, key))
+            assert getattr(ta, key).tobytes() == getattr(tb, key).tobytes(), key
         assert ta.meta == tb.meta
         assert ta.meta["class"] == "cake" and ta.meta["outcome"] in (
             "success", "timeout", "torque_limit", "non_finite")

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from pipeline.config import GainSet, Params, to_dict
 from pipeline.data.trial import save_trial
+from pipeline.parallel import map_ordered
 
 GAIN_SOURCES = ("object", "class", "general")
 
@@ -106,39 +107,68 @@ def plan_class_trials(params: Params, class_name: str) -> List[TrialSpec]:
     return specs
 
 
+class _RunTrial:
+    """Runs one :class:`TrialSpec` of a class (picklable; each process builds its own env
+    on first use and reuses it, as one sequential run does)."""
+
+    def __init__(self, params: Params, class_name: str) -> None:
+        self.params, self.class_name = params, class_name
+        self.env = None
+
+    def __call__(self, spec: TrialSpec):
+        from pipeline.sim.env import CuttingEnv  # pybullet only where trials are run
+        from pipeline.sim.tracking import run_tracking_trial, sample_size
+
+        params, class_name = self.params, self.class_name
+        cls = params.classes[class_name]
+        if self.env is None:
+            self.env = CuttingEnv(params.sim, gui=params.sim.gui)
+        size = sample_size(cls, np.random.default_rng(spec.seed + 1))
+        trial = run_tracking_trial(
+            params, class_name, spec.gains, size, spec.seed,
+            saw=spec.gains.saw_frequency > 0, env=self.env,
+        )
+        trial.meta.update(
+            trial_id=spec.trial_id, split=spec.split, role=cls.split,
+            gain_source=spec.gain_source, gains=to_dict(spec.gains), seed=spec.seed,
+            size=size, source="sim",
+        )
+        trial.meta["class"] = class_name
+        return trial
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+            self.env = None
+
+    def __getstate__(self) -> dict:
+        return {"params": self.params, "class_name": self.class_name, "env": None}
+
+
 def collect_class(params: Params, class_name: str, out_dir: Path | str, progress: bool = True) -> List[Path]:
     """Run and write every trial of ``class_name`` into ``out_dir`` (one ``.npz`` each,
-    written atomically) plus ``index.json`` (one line of metadata per trial)."""
-    from pipeline.sim.env import CuttingEnv  # pybullet only where trials are run
-    from pipeline.sim.tracking import run_tracking_trial, sample_size
-
+    written atomically) plus ``index.json`` (one line of metadata per trial).  The trials
+    run in ``collect.workers`` processes (:func:`pipeline.parallel.map_ordered`); the files
+    are identical for any number of workers."""
     specs = plan_class_trials(params, class_name)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    cls = params.classes[class_name]
-    env = CuttingEnv(params.sim, gui=params.sim.gui)
     paths: List[Path] = []
     index = []
+    bar = tqdm(total=len(specs), desc=f"collect {class_name}", unit="trial", disable=not progress)
+
+    def write(i: int, trial) -> None:
+        paths.append(save_trial(trial, out_dir / f"{specs[i].trial_id}.npz"))
+        index.append({k: trial.meta.get(k) for k in (
+            "trial_id", "split", "gain_source", "outcome", "time_to_board_s", "seed")})
+        bar.set_postfix(outcome=trial.meta.get("outcome"))
+        bar.update()
+
     try:
-        bar = tqdm(specs, desc=f"collect {class_name}", unit="trial", disable=not progress)
-        for spec in bar:
-            size = sample_size(cls, np.random.default_rng(spec.seed + 1))
-            trial = run_tracking_trial(
-                params, class_name, spec.gains, size, spec.seed,
-                saw=spec.gains.saw_frequency > 0, env=env,
-            )
-            trial.meta.update(
-                trial_id=spec.trial_id, split=spec.split, role=cls.split,
-                gain_source=spec.gain_source, gains=to_dict(spec.gains), seed=spec.seed,
-                size=size, source="sim",
-            )
-            trial.meta["class"] = class_name
-            paths.append(save_trial(trial, out_dir / f"{spec.trial_id}.npz"))
-            index.append({k: trial.meta.get(k) for k in (
-                "trial_id", "split", "gain_source", "outcome", "time_to_board_s", "seed")})
-            bar.set_postfix(outcome=trial.meta.get("outcome"))
+        map_ordered(_RunTrial(params, class_name), specs, params.collect.workers,
+                    name=lambda spec: f"{class_name} trial {spec.trial_id}", on_result=write)
     finally:
-        env.close()
+        bar.close()
     tmp = out_dir / ".index.json.tmp"
     tmp.write_text(json.dumps(index, indent=1))
     os.replace(tmp, out_dir / "index.json")
