@@ -1,0 +1,146 @@
+"""Per-stage wall time of ``dvc repro`` from nothing, in a temporary copy of the project.
+
+Copies the code and configuration (no data, models or DVC cache) into a temporary
+directory, writes its ``params.yaml`` (``--profile NAME`` merges ``conf/NAME.yaml``, e.g.
+``--profile test`` for a quick run; none: the default params), ``git init`` and runs
+``dvc repro`` there.  Each stage's time is measured from the moment DVC announces it
+(``Running stage 'NAME':``, read from its unbuffered output as it runs) to the next
+announcement or the end of the run, so it includes DVC's own hashing and caching of the
+stage's outputs and the stage times add up to the whole run.  ``groups`` sums the stages
+of a ``foreach`` (``collect@banana`` + ... -> ``collect``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+
+from pipeline.config import PROJECT_ROOT, write_profiled_params
+
+# what a fresh clone needs to run the pipeline (no data/, models/, metrics/, DVC cache)
+PROJECT_FILES = ("pipeline", "stages", "conf", "dvc.yaml", "pyproject.toml", ".dvc/config", ".dvcignore", ".gitignore")
+_RUNNING = re.compile(r"Running stage '([^']+)'")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--profile", action="append", default=[], metavar="NAME",
+                        help="merge conf/NAME.yaml into the copy's params (e.g. test); repeatable")
+    parser.add_argument("--keep", metavar="DIR", help="run in DIR (must not exist) and keep it")
+    parser.add_argument("--log", metavar="FILE", help="write dvc's full output to FILE")
+
+
+def copy_project(dest: Path, profiles: Sequence[str], root: Path = PROJECT_ROOT) -> Path:
+    """The project's code and config in ``dest`` with the profiled ``params.yaml``, a git repo."""
+    dest.mkdir(parents=True, exist_ok=False)
+    for item in PROJECT_FILES:
+        src = root / item
+        if not src.exists():
+            continue
+        dst = dest / item
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.is_dir():
+            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy2(src, dst)
+    write_profiled_params(root, list(profiles), dest / "params.yaml")
+    subprocess.run(["git", "init", "-q"], cwd=dest, check=True)
+    return dest
+
+
+def stage_times(lines: Iterable[str], clock: Callable[[], float]) -> Tuple[List[Tuple[str, float]], float]:
+    """``[(stage, seconds)]`` in run order and the total, from DVC's output ``lines``
+    (consumed as they are produced; ``clock()`` is read at each line and at the end)."""
+    start = clock()
+    stages: List[Tuple[str, float]] = []
+    current: Optional[str] = None
+    t_current = start
+    for line in lines:
+        m = _RUNNING.search(line)
+        if m:
+            now = clock()
+            if current is not None:
+                stages.append((current, now - t_current))
+            current, t_current = m.group(1), now
+    end = clock()
+    if current is not None:
+        stages.append((current, end - t_current))
+    return stages, end - start
+
+
+def group_times(stages: Sequence[Tuple[str, float]]) -> Dict[str, float]:
+    """Stage times summed per ``foreach`` group (the name before ``@``), in run order."""
+    groups: Dict[str, float] = {}
+    for name, s in stages:
+        key = name.split("@", 1)[0]
+        groups[key] = groups.get(key, 0.0) + s
+    return groups
+
+
+def run(args: argparse.Namespace) -> dict:
+    profiles = list(getattr(args, "profile", []) or [])
+    keep = getattr(args, "keep", None)
+    tmp = None
+    if keep:
+        root = Path(keep).resolve()
+    else:
+        tmp = tempfile.mkdtemp(prefix="cutting-repro-")
+        root = Path(tmp) / "project"
+    try:
+        copy_project(root, profiles)
+        env = dict(os.environ, PYTHONPATH=str(root), PYTHONUNBUFFERED="1", DVC_NO_ANALYTICS="1")
+        log_path = getattr(args, "log", None)
+        log = open(log_path, "w") if log_path else None
+        output: List[str] = []
+
+        def lines(proc: subprocess.Popen) -> Iterable[str]:
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                output.append(line)
+                if log:
+                    log.write(line)
+                    log.flush()
+                yield line
+
+        proc = subprocess.Popen([sys.executable, "-m", "dvc", "repro"], cwd=root, env=env, text=True,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        try:
+            stages, total = stage_times(lines(proc), time.perf_counter)
+        finally:
+            rc = proc.wait()
+            if log:
+                log.close()
+        if rc != 0:
+            tail = "".join(output[-40:])
+            raise RuntimeError(f"dvc repro failed (exit {rc}) in {root}:\n{tail}")
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return {
+        "profile": profiles or ["default"],
+        "stages": dict(stages),
+        "order": [name for name, _ in stages],
+        "groups": group_times(stages),
+        "total_s": total,
+        "cpu_count": os.cpu_count(),
+        "kept": str(root) if keep else None,
+    }
+
+
+def describe(r: dict) -> str:
+    total = r["total_s"]
+    width = max([len(n) for n in r["order"]] + [12])
+    rows = [f"dvc repro from nothing ({'+'.join(r['profile'])} params, {r['cpu_count']} CPUs): {total:.1f} s",
+            f"  {'stage':<{width}}  {'seconds':>8}  {'share':>6}"]
+    for name in r["order"]:
+        s = r["stages"][name]
+        rows.append(f"  {name:<{width}}  {s:8.1f}  {100 * s / total:5.1f}%")
+    rows.append("  by group: " + ", ".join(f"{k} {v:.1f} s" for k, v in r["groups"].items()))
+    return "\n".join(rows)

@@ -1,0 +1,40 @@
+"""``python -m pipeline.bench repro``: stage times from DVC's output, and a real run."""
+
+import argparse
+import itertools
+
+import pytest
+
+from pipeline.bench import repro
+
+
+def test_stage_times_from_dvc_output():
+    ticks = itertools.count(0.0, 1.0)  # the clock advances 1 s per reading
+    lines = [
+        "Running stage 'collect@banana':\n", "> python stages/collect.py banana\n",
+        "Generating lock file 'dvc.lock'\n",
+        "Running stage 'collect@cake':\n", "> python stages/collect.py cake\n",
+        "Running stage 'preprocess':\n", "Updating lock file 'dvc.lock'\n",
+    ]
+    stages, total = repro.stage_times(iter(lines), lambda: next(ticks))
+    # readings: start 0, banana 1, cake 2, preprocess 3, end 4
+    assert stages == [("collect@banana", 1.0), ("collect@cake", 1.0), ("preprocess", 1.0)]
+    assert total == 4.0
+    assert repro.group_times(stages) == {"collect": 2.0, "preprocess": 1.0}
+
+
+def test_no_stage_run():
+    stages, total = repro.stage_times(iter(["Data and pipelines are up to date.\n"]), iter([0.0, 2.5]).__next__)
+    assert stages == [] and total == 2.5
+
+
+@pytest.mark.slow
+def test_repro_bench_on_the_test_profile(tmp_path):
+    args = argparse.Namespace(profile=["test"], keep=str(tmp_path / "copy"), log=str(tmp_path / "dvc.log"))
+    r = repro.run(args)
+    assert r["order"][0].startswith("collect@") and "report" in r["order"]
+    assert len([s for s in r["order"] if s.startswith("collect@")]) == 9
+    assert abs(sum(r["stages"].values()) - r["total_s"]) < 1.0
+    assert all(s > 0 for s in r["stages"].values())
+    assert "report" in repro.describe(r)
+    assert (tmp_path / "copy" / "reports" / "report.md").exists()
