@@ -11,9 +11,13 @@ callback advances every sample by one block (the model step of the shared rollou
 history's recurrent state encoded once and broadcast, the predicted ``Δp`` fed back, the
 sensed force held), its running cost is :func:`pipeline.control.cost.cutting_cost` on that
 block.  Before timing, the peer's predicted positions are checked against ours for the
-same candidates (``peer_max_abs_diff_m``).  ``ratio_to_pytorch_mppi`` is our MPPI
+same candidates (``peer_max_abs_diff_m``).  Ours runs the rollout's no-grad fast path (the
+same function, regrouped: :mod:`pipeline.models.rollout`); the peer calls the model's
+``forward`` one block at a time, as a pytorch_mppi user would.  ``ratio_to_pytorch_mppi`` is our MPPI
 planner's decision time over pytorch_mppi's for the same ``K x H`` (< 1: ours is faster);
 ``decision_ms_*`` are for the configured planner (``mpc.planner``, the paper's shooting).
+The three are timed in turn, decision by decision, so a shared machine's load changes
+hit them alike (medians of ``--repeats``, a quarter of them at 1000 x 5).
 """
 
 from __future__ import annotations
@@ -57,15 +61,19 @@ def _setup(params: Params, arch: str) -> Tuple[torch.nn.Module, Normalizer, np.n
     return model, norm, history
 
 
-def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 5) -> float:
+def _interleaved_median_ms(fns: Dict[str, Callable[[], object]], repeats: int, warmup: int = 5) -> Dict[str, float]:
+    """Median wall time (ms) of each function, the functions called in turn (round-robin),
+    so that a load change on a shared machine affects all of them alike."""
     for _ in range(warmup):
-        fn()
-    times = []
+        for fn in fns.values():
+            fn()
+    times: Dict[str, list] = {key: [] for key in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1000.0)
+        for key, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[key].append(time.perf_counter() - t0)
+    return {key: float(np.median(t) * 1000.0) for key, t in times.items()}
 
 
 class PeerDynamics:
@@ -160,27 +168,29 @@ def run(args: argparse.Namespace) -> Dict[str, float]:
         scorer = ModelScorer(model, norm, p)
         scorer.p_table, scorer.p_center = P_TABLE, P_CENTER
         n = max(10, repeats if K <= 100 else repeats // 4)
+        fns: Dict[str, Callable[[], object]] = {}
         for kind in (params.mpc.planner, "mppi"):
             planner = make_planner(cfg, seed=0, kind=kind)
 
-            def decide() -> object:
+            def decide(planner=planner) -> object:
                 with torch.inference_mode():
                     scorer.set_decision(history, P_LAST, 0.0)
                     return planner.plan(scorer)
 
             key = f"decision_ms_{K}x{H}" if kind == params.mpc.planner else f"ours_mppi_ms_{K}x{H}"
-            result[key] = _median_ms(decide, n)
+            fns[key] = decide
         scorer.set_decision(history, P_LAST, 0.0)
         result[f"peer_max_abs_diff_m_{K}x{H}"] = _check_peer(p, model, scorer, K, H)
         mppi, _ = _peer(p, model, scorer, K, H)
         x0 = torch.zeros(6 * scorer.M)
 
-        def peer_decide() -> object:
+        def peer_decide(mppi=mppi) -> object:
             with torch.inference_mode():
                 scorer.set_decision(history, P_LAST, 0.0)
                 return mppi.command(x0)
 
-        result[f"pytorch_mppi_ms_{K}x{H}"] = _median_ms(peer_decide, n)
+        fns[f"pytorch_mppi_ms_{K}x{H}"] = peer_decide
+        result.update(_interleaved_median_ms(fns, n))
     result["ratio_to_pytorch_mppi"] = result["ours_mppi_ms_25x5"] / result["pytorch_mppi_ms_25x5"]
     result["ratio_to_pytorch_mppi_1000x5"] = result["ours_mppi_ms_1000x5"] / result["pytorch_mppi_ms_1000x5"]
     result["budget_ms"] = 1000.0 / params.sim.control_hz * params.preprocess.block_size
@@ -190,12 +200,12 @@ def run(args: argparse.Namespace) -> Dict[str, float]:
 def describe(r: Dict[str, float]) -> str:
     return "\n".join([
         f"MPC decision latency, 1 thread, {r['arch']} with random weights (median):",
-        f"  25 x 5   : {r['decision_ms_25x5']:.3f} ms (target < 2 ms)   our MPPI {r['ours_mppi_ms_25x5']:.3f} ms"
+        f"  25 x 5   : {r['decision_ms_25x5']:.3f} ms (target <= 0.5 ms)   our MPPI {r['ours_mppi_ms_25x5']:.3f} ms"
         f"   pytorch_mppi {r['pytorch_mppi_ms_25x5']:.3f} ms",
-        f"  1000 x 5 : {r['decision_ms_1000x5']:.3f} ms (target < 20 ms)  our MPPI {r['ours_mppi_ms_1000x5']:.3f} ms"
+        f"  1000 x 5 : {r['decision_ms_1000x5']:.3f} ms   our MPPI {r['ours_mppi_ms_1000x5']:.3f} ms"
         f"   pytorch_mppi {r['pytorch_mppi_ms_1000x5']:.3f} ms",
         f"  ratio ours/pytorch_mppi (MPPI, same model and cost): {r['ratio_to_pytorch_mppi']:.2f} at 25 x 5, "
-        f"{r['ratio_to_pytorch_mppi_1000x5']:.2f} at 1000 x 5",
+        f"{r['ratio_to_pytorch_mppi_1000x5']:.2f} at 1000 x 5 (target <= 0.5)",
         f"  peer vs shared rollout, max |Δp|: {r['peer_max_abs_diff_m_25x5']:.2e} m; "
         f"real-time budget {r['budget_ms']:.0f} ms",
     ])

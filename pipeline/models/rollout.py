@@ -17,10 +17,10 @@ validation, evaluation, the MPC) and for a model that implements the fast step
 computed regrouped, feature-major (``features x K``, so the gate slices are contiguous):
 
 - the first layer ``W x + b`` is split by the input's column groups,
-  ``W_dp Δp + W_fs f_s + W_fr f_r + b``; the held ``f_s`` part is computed once and the
-  ``f_r`` part of all ``H`` blocks in one batched product;
+  ``W_dp Δp + W_fs f_s + W_fr f_r + b``; the held ``f_s`` part is computed once;
 - the fed-back ``Δp̂ = W_out u + b_out`` enters through the fused ``(W_dp W_out) u + W_dp b_out``,
-  so a step needs no concatenation and no ``9M x 9M`` product;
+  so a step is one ``D x (E + 3M)`` product with ``[u; f_r]`` instead of ``9M x 9M``; a
+  force held over each block (the MPC's candidates) needs only ``Σ_m W_fr[m]``, ``D x 3``;
 - the recurrent cells run on pre-transposed weights (the model's :meth:`fast_step`);
 - the history's state of a batch-1 history is kept for the next call with the same
   history tensor (the CEM's iterations score one history several times).
@@ -122,7 +122,8 @@ class _FastWeights:
     w_fr: torch.Tensor  # D x 3M: its f_r columns
     w_fr_block: torch.Tensor  # D x 3: the f_r columns summed over the block's M steps
     b_in: torch.Tensor  # D x 1: its bias + W_dp b_out
-    w_fb: torch.Tensor  # D x E: W_dp W_out, the fed-back prediction
+    w_fb_fr: torch.Tensor  # D x (E + 3M): [W_dp W_out (the fed-back prediction), W_fr]
+    w_fb_fr_block: torch.Tensor  # D x (E + 3): [W_dp W_out, the block-summed W_fr]
     w_out_t: torch.Tensor  # E x 3M: the last layer, transposed
     b_out: torch.Tensor  # 3M: its bias
     core: Any  # the model's fast_weights()
@@ -155,12 +156,14 @@ def _fast_weights(model: BlockDynamics) -> _FastWeights:
     w = first.weight.detach().reshape(first.out_features, M, N_FEATURES)
     w_dp, w_fs, w_fr = (w[:, :, part].reshape(first.out_features, 3 * M).contiguous() for part in (_DP, _FS, _FR))
     w_out, b_out = last.weight.detach(), last.bias.detach()
+    w_fr_block = w[:, :, _FR].sum(dim=1)
+    w_fb = w_dp @ w_out
     fw = _FastWeights(
         params=params, key=key or (),
         w_first=first.weight.detach(), b_first=first.bias.detach().unsqueeze(1),
-        w_dp=w_dp, w_fs=w_fs, w_fr=w_fr, w_fr_block=w[:, :, _FR].sum(dim=1),
+        w_dp=w_dp, w_fs=w_fs, w_fr=w_fr, w_fr_block=w_fr_block,
         b_in=(first.bias.detach() + w_dp @ b_out).unsqueeze(1),
-        w_fb=w_dp @ w_out,
+        w_fb_fr=torch.cat([w_fb, w_fr], dim=1), w_fb_fr_block=torch.cat([w_fb, w_fr_block], dim=1),
         w_out_t=w_out.t().contiguous(), b_out=b_out,
         core=model.fast_weights(),
     )
@@ -200,22 +203,21 @@ def _rollout_fast(model: BlockDynamics, history: torch.Tensor, future_f_r: torch
     last = history[:, -1]  # B x M x 9
     dp_t = last[..., _DP].reshape(B, 3 * M).t()  # 3M x B
     fs_t = last[..., _FS].reshape(B, 3 * M).t()  # 3M x B: the held f_s
-    held = torch.addmm(fw.b_in, fw.w_fs, fs_t)  # D x B
+    held = torch.addmm(fw.b_in, fw.w_fs, fs_t)  # D x B: bias + W_dp b_out + W_fs f_s
     if future_f_r.stride(2) == 0:
         # f_r held over each block (an expanded K x H x 1 x 3, the MPC's candidates): the
         # M steps share their f_r, so the first layer sees Σ_m W_fr[m] f_r
-        fr_t = future_f_r[:, :, 0].transpose(0, 1).reshape(H * K, 3).t()  # 3 x (H K), block-major
-        pre = torch.mm(fw.w_fr_block, fr_t)
+        fr_t = future_f_r[:, :, 0].permute(1, 2, 0).contiguous()  # H x 3 x K
+        w_fr, w_fb_fr = fw.w_fr_block, fw.w_fb_fr_block
     else:
-        fr_t = future_f_r.transpose(0, 1).reshape(H * K, 3 * M).t()  # 3M x (H K), block-major
-        pre = torch.mm(fw.w_fr, fr_t)
-    pre = pre.view(-1, H, K).add_(held.unsqueeze(1))  # D x H x K
-    # block 0 is fed the measured Δp: W_dp Δp = W_dp (Δp - b_out) + W_dp b_out (in b_in)
-    a = pre[:, 0] + fw.w_dp @ (dp_t - fw.b_out.unsqueeze(1))  # D x K
+        fr_t = future_f_r.reshape(K, H, 3 * M).permute(1, 2, 0).contiguous()  # H x 3M x K
+        w_fr, w_fb_fr = fw.w_fr, fw.w_fb_fr
+    # block 0 is fed the measured Δp: W_dp Δp = W_dp (Δp - b_out) + W_dp b_out (in held)
+    a = torch.addmm(held + fw.w_dp @ (dp_t - fw.b_out.unsqueeze(1)), w_fr, fr_t[0])  # D x K
     us = []
     for h in range(H):
-        if h:
-            a = torch.addmm(pre[:, h], fw.w_fb, u)
+        if h:  # the fed-back prediction and the block's f_r in one product
+            a = torch.addmm(held, w_fb_fr, torch.cat([u, fr_t[h]]))
         u, state = model.fast_step(fw.core, a, state)  # E x K
         us.append(u)
     u_all = torch.stack(us).permute(2, 0, 1).reshape(K * H, -1)  # (K H) x E
