@@ -2,16 +2,12 @@
 
 import json
 import os
-import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-from pipeline.config import PROJECT_ROOT, write_profiled_params
-
-COPY = ["pipeline", "stages", "conf", "dvc.yaml", "pyproject.toml", ".dvc/config", ".dvcignore", ".gitignore"]
+from pipeline.bench.repro import copy_project
 
 
 def _run(cmd, cwd, env):
@@ -22,20 +18,8 @@ def _run(cmd, cwd, env):
 
 @pytest.fixture(scope="module")
 def project(tmp_path_factory):
-    root = tmp_path_factory.mktemp("project")
-    for item in COPY:
-        src = PROJECT_ROOT / item
-        if not src.exists():
-            continue
-        dst = root / item
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        if src.is_dir():
-            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
-        else:
-            shutil.copy2(src, dst)
-    write_profiled_params(PROJECT_ROOT, ["test"], root / "params.yaml")
+    root = copy_project(tmp_path_factory.mktemp("project"), ["test"])
     env = dict(os.environ, PYTHONPATH=str(root), DVC_NO_ANALYTICS="1")
-    _run(["git", "init", "-q"], root, env)
     _run([sys.executable, "-m", "dvc", "repro"], root, env)
     return root, env
 

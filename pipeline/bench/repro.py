@@ -38,8 +38,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def copy_project(dest: Path, profiles: Sequence[str], root: Path = PROJECT_ROOT) -> Path:
-    """The project's code and config in ``dest`` with the profiled ``params.yaml``, a git repo."""
-    dest.mkdir(parents=True, exist_ok=False)
+    """The project's code and config in ``dest`` (new or empty) with the profiled
+    ``params.yaml``, as a git repo: what a fresh clone has before ``dvc repro``."""
+    dest.mkdir(parents=True, exist_ok=True)
+    if any(dest.iterdir()):
+        raise ValueError(f"{dest}: not empty")
     for item in PROJECT_FILES:
         src = root / item
         if not src.exists():

@@ -88,10 +88,11 @@ class LSTMDynamics(BlockDynamics):
         x = torch.tanh(a)
         new: FastState = []
         for (w_ih, w_hh, b), (h, c) in zip(weights, state):
-            gates = torch.addmm(torch.addmm(b, w_hh, h), w_ih, x)  # 4H x K, rows (i, f, o, g)
-            sig = gates[: 3 * n].sigmoid_()
-            c = torch.mul(sig[n : 2 * n], c).addcmul_(sig[:n], gates[3 * n :].tanh_())
-            x = torch.tanh(c).mul_(sig[2 * n :])
+            gates = torch.addmm(torch.addmm(b, w_hh, h), w_ih, x).view(4, n, -1)  # (i, f, o, g) x H x K
+            gates[:3].sigmoid_()
+            i, f, o, g = gates.unbind(0)
+            c = torch.mul(f, c).addcmul_(i, g.tanh_())
+            x = torch.tanh(c).mul_(o)
             new.append((x, c))
         return x, new
 
