@@ -25,7 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
-from typing import Callable, Dict, Tuple
+from typing import Any, Callable, Dict, Tuple
 
 import numpy as np
 import torch
@@ -46,6 +46,8 @@ P_TABLE, P_CENTER = 0.73, 0.0
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=100, help="timed decisions per size (median reported)")
     parser.add_argument("--arch", default="lstm", help="model architecture (lstm | rnn)")
+    parser.add_argument("--cpu-time", action="store_true",
+                        help="time with the thread's CPU clock instead of the wall clock (a shared, loaded machine)")
 
 
 def _setup(params: Params, arch: str) -> Tuple[torch.nn.Module, Normalizer, np.ndarray]:
@@ -61,18 +63,19 @@ def _setup(params: Params, arch: str) -> Tuple[torch.nn.Module, Normalizer, np.n
     return model, norm, history
 
 
-def _interleaved_median_ms(fns: Dict[str, Callable[[], object]], repeats: int, warmup: int = 5) -> Dict[str, float]:
-    """Median wall time (ms) of each function, the functions called in turn (round-robin),
-    so that a load change on a shared machine affects all of them alike."""
+def _interleaved_median_ms(fns: Dict[str, Callable[[], object]], repeats: int, warmup: int = 5,
+                           clock: Callable[[], float] = time.perf_counter) -> Dict[str, float]:
+    """Median time (ms, by ``clock``) of each function, the functions called in turn
+    (round-robin), so that a load change on a shared machine affects all of them alike."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     times: Dict[str, list] = {key: [] for key in fns}
     for _ in range(repeats):
         for key, fn in fns.items():
-            t0 = time.perf_counter()
+            t0 = clock()
             fn()
-            times[key].append(time.perf_counter() - t0)
+            times[key].append(clock() - t0)
     return {key: float(np.median(t) * 1000.0) for key, t in times.items()}
 
 
@@ -155,12 +158,15 @@ def _check_peer(params: Params, model, scorer: ModelScorer, K: int, H: int) -> f
     return float((torch.stack(peer, dim=1) - ours).abs().max())
 
 
-def run(args: argparse.Namespace) -> Dict[str, float]:
+def run(args: argparse.Namespace) -> Dict[str, Any]:
     torch.set_num_threads(1)
     params = load_params(PROJECT_ROOT)
     repeats = int(getattr(args, "repeats", 100))
     model, norm, history = _setup(params, getattr(args, "arch", "lstm"))
-    result: Dict[str, float] = {"threads": 1, "arch": getattr(args, "arch", "lstm"), "random_weights": True}
+    cpu = bool(getattr(args, "cpu_time", False))
+    clock = time.thread_time if cpu else time.perf_counter
+    result: Dict[str, Any] = {"threads": 1, "arch": getattr(args, "arch", "lstm"), "random_weights": True,
+                              "clock": "thread_cpu" if cpu else "wall"}
     for K in (25, 1000):
         H = 5
         cfg = dataclasses.replace(params.mpc, n_candidates=K, horizon=H)
@@ -190,16 +196,16 @@ def run(args: argparse.Namespace) -> Dict[str, float]:
                 return mppi.command(x0)
 
         fns[f"pytorch_mppi_ms_{K}x{H}"] = peer_decide
-        result.update(_interleaved_median_ms(fns, n))
+        result.update(_interleaved_median_ms(fns, n, clock=clock))
     result["ratio_to_pytorch_mppi"] = result["ours_mppi_ms_25x5"] / result["pytorch_mppi_ms_25x5"]
     result["ratio_to_pytorch_mppi_1000x5"] = result["ours_mppi_ms_1000x5"] / result["pytorch_mppi_ms_1000x5"]
     result["budget_ms"] = 1000.0 / params.sim.control_hz * params.preprocess.block_size
     return result
 
 
-def describe(r: Dict[str, float]) -> str:
+def describe(r: Dict[str, Any]) -> str:
     return "\n".join([
-        f"MPC decision latency, 1 thread, {r['arch']} with random weights (median):",
+        f"MPC decision latency, 1 thread, {r['arch']} with random weights (median, {r['clock']} clock):",
         f"  25 x 5   : {r['decision_ms_25x5']:.3f} ms (target <= 0.5 ms)   our MPPI {r['ours_mppi_ms_25x5']:.3f} ms"
         f"   pytorch_mppi {r['pytorch_mppi_ms_25x5']:.3f} ms",
         f"  1000 x 5 : {r['decision_ms_1000x5']:.3f} ms   our MPPI {r['ours_mppi_ms_1000x5']:.3f} ms"

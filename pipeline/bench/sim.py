@@ -4,7 +4,9 @@ Runs one whole tracking trial of a mid class (default cucumber, mid-range size, 
 gains, sawing) on one core and measures its wall time (reset excluded, the env reused as
 ``collect`` does), then steps the same scene with ``stepSimulation`` only for the same
 number of physics steps.  ``realtime_factor`` = simulated time / wall time;
-``ratio_to_bare_pybullet`` = trial wall time / bare stepping wall time.
+``ratio_to_bare_pybullet`` = trial wall time / bare stepping wall time.  ``--cpu-time``
+times both with the thread's CPU clock (on a shared, loaded machine the wall clock also
+counts the time other processes hold the core).
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from pipeline.config import PROJECT_ROOT, load_params
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--object", default="cucumber", help="class to cut (default: cucumber)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="params override")
+    parser.add_argument("--cpu-time", action="store_true",
+                        help="time with the thread's CPU clock instead of the wall clock (a shared, loaded machine)")
 
 
 def run(args: argparse.Namespace) -> Dict[str, Any]:
@@ -32,21 +36,24 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     name = getattr(args, "object", "cucumber")
     cls = params.classes[name]
     size = {k: float(np.mean(getattr(cls.size, k))) for k in ("width", "height", "length", "wall")}
+    cpu = bool(getattr(args, "cpu_time", False))
+    clock = time.thread_time if cpu else time.perf_counter
     with CuttingEnv(params.sim) as env:
         run_tracking_trial(params, name, cls.gains.cls, size, 0, env=env, timeout_s=0.5)  # warm-up
-        t0 = time.perf_counter()
+        t0 = clock()
         trial = run_tracking_trial(params, name, cls.gains.cls, size, 0, env=env)
-        wall = time.perf_counter() - t0
+        wall = clock() - t0
         env.reset(name, cls, size, 0)
         physics_steps = (len(trial) - 1) * int(params.sim.substeps)
         c = env.client
-        t0 = time.perf_counter()
+        t0 = clock()
         for _ in range(physics_steps):
             pb.stepSimulation(physicsClientId=c)
-        bare = time.perf_counter() - t0
+        bare = clock() - t0
     sim_time = float(trial.t[-1])
     return {
         "object": name,
+        "clock": "thread_cpu" if cpu else "wall",
         "outcome": trial.meta["outcome"],
         "control_steps": len(trial) - 1,
         "physics_steps": physics_steps,
@@ -65,7 +72,7 @@ def describe(result: Dict[str, Any]) -> str:
     return "\n".join([
         f"tracking trial ({r['object']}, {r['outcome']}): {r['sim_time_s']:.1f} s simulated, "
         f"{r['control_steps']} control / {r['physics_steps']} physics steps",
-        f"  wall {r['wall_time_s']:.2f} s -> {r['realtime_factor']:.1f}x real time "
+        f"  {r['clock']} {r['wall_time_s']:.2f} s -> {r['realtime_factor']:.1f}x real time "
         f"({r['us_per_control_step']:.0f} us per control step)",
         f"  bare pybullet stepping: {r['bare_wall_time_s']:.2f} s ({r['bare_realtime_factor']:.1f}x real time); "
         f"trial / bare = {r['ratio_to_bare_pybullet']:.2f}",
