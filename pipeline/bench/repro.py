@@ -33,7 +33,7 @@ _RUNNING = re.compile(r"Running stage '([^']+)'")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", action="append", default=[], metavar="NAME",
                         help="merge conf/NAME.yaml into the copy's params (e.g. test); repeatable")
-    parser.add_argument("--keep", metavar="DIR", help="run in DIR (must not exist) and keep it")
+    parser.add_argument("--keep", metavar="DIR", help="run in DIR (new or empty) and keep it")
     parser.add_argument("--log", metavar="FILE", help="write dvc's full output to FILE")
 
 
