@@ -39,6 +39,7 @@ stages:
         - pipeline/control/trajectory.py
         - pipeline/data/trial.py
         - pipeline/data/collect.py
+        - pipeline/parallel.py
       params:
         - classes.${key}
         - sim
