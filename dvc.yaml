@@ -43,6 +43,7 @@ stages:
         - pipeline/data/trial.py
         - pipeline/data/collect.py
         - pipeline/data/exploration.py
+        - pipeline/parallel.py
       params:
         - classes.${key}
         - sim

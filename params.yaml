@@ -36,6 +36,7 @@ collect:
   test_ka: [0.002, 0.003, 0.005]   # test split: test_repetitions x these Ka values per class
   train_trials: 34
   val_trials: 15
+  workers: 2                 # processes running a class's trials (pipeline/parallel.py); outputs do not depend on it
   gain_mix: {object: 0.4, class: 0.4, general: 0.2}
   # exploration trials (f_r on Y/Z held per block inside mpc.sampling, X held by mpc.kp_x: the MPC's
   # regime) added per class and split, as a fraction of its tracking trials (round half up)

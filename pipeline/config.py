@@ -166,6 +166,7 @@ class CollectConfig:
     # exploration trials (f_r held per block in the MPC's box) per split, as a fraction of the
     # split's tracking trials of each class (round half up; 0 = none), pipeline/data/exploration.py
     exploration: Dict[str, float] = _f(factory=lambda: {"train": 2.0, "val": 2.0, "test": 1.0}, ge=0)
+    workers: int = _f(2, ge=1)  # processes running a class's trials (the files do not depend on it)
 
 
 # --------------------------------------------------------------------------- preprocess
