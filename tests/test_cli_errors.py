@@ -72,7 +72,7 @@ def _cases(good: Path, bad: Path) -> Dict[str, Tuple[List[str], Path, str]]:
                      f"error: --model: 'gru' is not a model variant (have {models})"),
         "arg-bench": (_module("pipeline.bench", "gpu"), good,
                       "error: python -m pipeline.bench: argument NAME: invalid choice: 'gpu' "
-                      "(choose from 'sim', 'preprocess', 'train', 'mpc')"),
+                      "(choose from 'sim', 'preprocess', 'train', 'mpc', 'repro')"),
         "arg-recordings": (_module("pipeline.recordings", "export"), good,
                            "error: python -m pipeline.recordings: argument command: invalid choice: 'export' "
                            "(choose from 'import')"),
