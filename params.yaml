@@ -179,12 +179,13 @@ models:                      # one train/evaluate/mpc stage per variant; the pap
     curriculum: true
 
 train:
-  seeds: [0, 1]              # every variant trained and evaluated per seed: tables show mean ± std (default run ~15 min); the MPC uses the first
+  seeds: [0, 1, 2]           # every variant trained and evaluated per seed: tables show mean ± std; the MPC uses the first
   horizon: 5                 # H in blocks
   epochs_per_horizon: 10
   final_epochs: 20
   batch_size: 64             # ~2 s per paper-size epoch; larger batches learn less at lr 1e-4 (docs/models.md)
-  num_threads: 1
+  num_threads: 1             # torch threads per training process
+  workers: 2                 # processes training a variant's seeds at once (results do not depend on it)
   max_train_samples: 0
 
 evaluate:

@@ -219,12 +219,13 @@ class ModelConfig:
 # --------------------------------------------------------------------------- train
 @dataclass
 class TrainConfig:
-    seeds: List[int] = _f(factory=lambda: [0], ge=0)
+    seeds: List[int] = _f(factory=lambda: [0, 1, 2], ge=0)
     horizon: int = _f(5, ge=1)  # H, blocks predicted in the loss
     epochs_per_horizon: int = _f(10, ge=1)
     final_epochs: int = _f(20, ge=1)
     batch_size: int = _f(64, ge=1)
     num_threads: int = _f(1, ge=1)
+    workers: int = _f(2, ge=1)  # processes training seeds at once (results do not depend on it)
     max_train_samples: int = _f(0, ge=0)  # 0 = all; profiles shrink it
 
 

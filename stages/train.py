@@ -2,8 +2,9 @@
 
     python stages/train.py NAME
 
-Writes models/NAME/seed<s>/{model.pt,curve.csv} and plots/train/NAME.csv (the first
-seed's curve: the seed that ``load_model("models/NAME")`` loads).
+Writes models/NAME/seed<s>/{model.pt,curve.csv} and plots/train/NAME/seed<s>/ (each seed's
+DVCLive directory: metrics.json and plots/metrics/*.tsv, read by dvc exp show / dvc plots).
+The seeds train in ``train.workers`` processes.
 """
 
 import sys
@@ -20,7 +21,7 @@ def main() -> None:
     name = sys.argv[1]
     params = load_params()
     torch.set_num_threads(params.train.num_threads)
-    results = train_seeds(params, name, "data/blocks", f"models/{name}", f"plots/train/{name}.csv")
+    results = train_seeds(params, name, "data/blocks", f"models/{name}", f"plots/train/{name}")
     for seed, r in results.items():
         print(f"{name} seed {seed}: val_loss (H={params.train.horizon}) {r['val_loss']:.4f} "
               f"after {r['epochs']} epochs in {r['seconds']:.1f} s")

@@ -2,6 +2,7 @@
 ``train`` stage script."""
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -14,7 +15,7 @@ import torch
 from conftest import make_blocks_dir
 from pipeline.config import PROJECT_ROOT, load_params, write_profiled_params
 from pipeline.models import list_seeds, load_model, rollout
-from pipeline.models.train import CURVE_COLUMNS, TrainingInterrupted, train_seeds, train_variant
+from pipeline.models.train import CURVE_COLUMNS, TrainingInterrupted, read_curve, train_seeds, train_variant
 from pipeline.data.datasets import BlockWindows
 
 
@@ -127,16 +128,33 @@ def test_bad_inputs_name_the_key_or_file(tmp_path, blocks_dir, params):
         train_variant(params, "lstm", short, tmp_path / "m", seed=0, cache_dir=tmp_path / "cache")
 
 
-def test_train_seeds_layout(tmp_path, blocks_dir):
-    p = load_params(PROJECT_ROOT, profiles=["test"], overrides=["train.seeds=[2,0]"])
-    results = train_seeds(p, "lstm", blocks_dir, tmp_path / "models" / "lstm", tmp_path / "plot.csv")
-    assert sorted(results) == [0, 2]
-    assert list_seeds(tmp_path / "models" / "lstm") == [0, 2]
-    # the plot is the first listed seed's curve
-    assert _curve(tmp_path / "plot.csv") == _curve(tmp_path / "models" / "lstm" / "seed2" / "curve.csv")
+def _digest(root):
+    return {str(f.relative_to(root)): f.read_bytes() for f in sorted(root.rglob("*")) if f.is_file()}
+
+
+def test_train_seeds_layout_and_workers(tmp_path, blocks_dir):
+    p = load_params(PROJECT_ROOT, profiles=["test"], overrides=["train.seeds=[2,0,1]"])
+    one = train_seeds(p, "lstm", blocks_dir, tmp_path / "w1" / "models", tmp_path / "w1" / "live", workers=1)
+    assert list(one) == [2, 0, 1]
+    assert list_seeds(tmp_path / "w1" / "models") == [0, 1, 2]
+    # every seed's DVCLive dir: summary + one tsv row per epoch, the curve read back from it
+    for seed in (0, 1, 2):
+        live = tmp_path / "w1" / "live" / f"seed{seed}"
+        summary = json.loads((live / "metrics.json").read_text())
+        assert summary["val"]["loss_h"] == pytest.approx(one[seed]["val_loss"], rel=1e-6)
+        assert read_curve(live) == _curve_rows(tmp_path / "w1" / "models" / f"seed{seed}" / "curve.csv")
+    # two processes give the same bytes as one
+    two = train_seeds(p, "lstm", blocks_dir, tmp_path / "w2" / "models", tmp_path / "w2" / "live", workers=2)
+    assert {s: r["val_loss"] for s, r in two.items()} == {s: r["val_loss"] for s, r in one.items()}
+    for sub in ("models", "live"):
+        assert _digest(tmp_path / "w1" / sub) == _digest(tmp_path / "w2" / sub), sub
     with pytest.raises(ValueError, match="train.seeds"):
         train_seeds(load_params(PROJECT_ROOT, profiles=["test"], overrides=["train.seeds=[1,1]"]),
-                    "lstm", blocks_dir, tmp_path / "x", tmp_path / "x.csv")
+                    "lstm", blocks_dir, tmp_path / "x", tmp_path / "xl")
+
+
+def _curve_rows(path):
+    return [{k: (int(v) if k in ("epoch", "horizon") else float(v)) for k, v in row.items()} for row in _curve(path)]
 
 
 @pytest.mark.slow
@@ -148,6 +166,6 @@ def test_stage_script(tmp_path):
                           cwd=tmp_path, env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "models" / "lstm_c" / "seed0" / "model.pt").exists()
-    rows = _curve(tmp_path / "plots" / "train" / "lstm_c.csv")
-    assert [int(r["epoch"]) for r in rows] == [0, 1]
+    rows = read_curve(tmp_path / "plots" / "train" / "lstm_c" / "seed0")
+    assert [r["epoch"] for r in rows] == [0, 1]
     assert "val_loss" in proc.stdout and not list((tmp_path / ".cache").rglob("*.ckpt"))

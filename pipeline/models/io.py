@@ -7,6 +7,7 @@ holds the weights and ``info`` (``arch``, ``sizes``, ``name``, ``label``, ``seed
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from pathlib import Path
@@ -32,7 +33,9 @@ def save_model(path: Path | str, model: BlockDynamics, info: Dict[str, Any]) -> 
     path = Path(path)
     if path.suffix != ".pt":
         path = path / MODEL_FILE
-    info = dict(info, arch=model.arch, sizes=model.sizes(), M=model.block_size)
+    # a JSON round trip: pickle's memo follows object identity (a string shared or not in the
+    # calling process), the file's bytes must follow only the values
+    info = json.loads(json.dumps(dict(info, arch=model.arch, sizes=model.sizes(), M=model.block_size)))
     missing = [k for k in REQUIRED_INFO if k not in info]
     if missing:
         raise ValueError(f"save_model: info lacks {', '.join(missing)}")

@@ -5,21 +5,30 @@
 and the variant's schedule (:mod:`pipeline.models.curriculum`), and fits a
 :class:`~pipeline.models.module.DynamicsModule`.
 
-Reproducible: ``seed_everything(seed)``, ``deterministic=True``, no worker processes,
-``train.num_threads`` threads, and a shuffle that depends only on (seed, epoch).
+Logged with DVCLive's Lightning logger (:func:`live_logger`): one DVCLive directory per
+seed (``metrics.json`` = the last epoch, ``plots/metrics/<name>.tsv`` = one row per epoch,
+``step`` = optimizer steps), which ``dvc exp show`` / ``dvc plots show`` read.
+:func:`train_seeds` trains the seeds of ``train.seeds`` in ``train.workers`` processes.
+
+Reproducible: ``seed_everything(seed)``, ``deterministic=True``, no DataLoader workers,
+``train.num_threads`` threads, and a shuffle that depends only on (seed, epoch): a seed's
+run is the same in any process, so results do not depend on ``train.workers``.
 Resumable: DVC deletes a stage's outs before it runs, so the checkpoint lives outside them,
 in ``<cache_dir>/<name>/seed<s>-<hash>/last.ckpt`` (hash of the variant's and the train
 params, L and the data's stats.json); an interrupted run resumes from it, a finished run
-deletes it.
+deletes it.  The DVCLive directory lives next to the checkpoint while training (a resumed
+run appends to it) and is copied to ``live_dir`` at the end.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import csv
 import hashlib
 import json
 import logging
+import multiprocessing
 import shutil
 import sys
 import time
@@ -29,7 +38,10 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence
 
 import lightning.pytorch as pl
 import torch
+from dvclive import Live
+from dvclive.lightning import DVCLiveLogger
 from lightning.pytorch.callbacks import ModelCheckpoint
+from tqdm import tqdm
 
 from pipeline.config import Params, to_dict
 from pipeline.data.datasets import BlockWindows, window_loader
@@ -49,28 +61,65 @@ class TrainingInterrupted(RuntimeError):
     the checkpoint is kept so the next call resumes."""
 
 
-class CurveRecorder(pl.Callback):
-    """Collects one row (from ``DynamicsModule.epoch_metrics``) of :data:`CURVE_COLUMNS` per epoch; its rows are saved in the
-    checkpoint so a resumed run writes the whole curve."""
+class EpochBar(pl.Callback):
+    """A tqdm bar over the epochs of one run (stderr, one bar per process ``position``),
+    its postfix the last epoch's horizon, lr and losses.  Lightning's own bar (per step)
+    is off: it floods DVC's logs."""
 
-    def __init__(self, label: str = "", progress: bool = False) -> None:
-        self.rows: List[Dict[str, float]] = []
-        self.label, self.progress = label, progress
+    def __init__(self, label: str, position: int = 0) -> None:
+        self.label, self.position = label, position
+        self.bar: Optional[tqdm] = None
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self.bar = tqdm(total=trainer.max_epochs, initial=trainer.current_epoch, desc=self.label,
+                        unit="epoch", position=self.position, leave=True, file=sys.stderr, dynamic_ncols=True)
 
     def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        # read from the module (exact floats; this hook runs before the module logs train_loss)
-        row = {"epoch": trainer.current_epoch, **pl_module.epoch_metrics()}
-        self.rows.append(row)
-        if self.progress:  # Lightning's bar is off (it floods DVC logs); one line per epoch instead
-            print(f"{self.label} epoch {row['epoch'] + 1}/{trainer.max_epochs}: H={row['horizon']} "
-                  f"lr={row['lr']:.2e} train_loss={row['train_loss']:.4f} val_loss={row['val_loss']:.4f}",
-                  file=sys.stderr, flush=True)
+        if self.bar is not None:
+            m = pl_module.epoch_metrics()
+            self.bar.set_postfix_str(f"H={m['horizon']} lr={m['lr']:.1e} train={m['train_loss']:.4f} "
+                                     f"val={m['val_loss']:.4f}", refresh=False)
+            self.bar.update(1)
 
-    def state_dict(self) -> Dict[str, Any]:
-        return {"rows": self.rows}
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
-    def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
-        self.rows = list(state_dict["rows"])
+
+class StageLive(Live):
+    """DVCLive's ``Live`` without its git/DVC integration.  In a pipeline stage dvc.yaml
+    declares the files and ``dvc exp run`` records the experiment; DVCLive's own
+    integration only opens the repository (slow, once per seed) and fails in a git repository
+    without commits (``SCMError: Empty git repo``)."""
+
+    def _init_dvc(self) -> None:
+        self._dvc_file = "dvc.yaml"  # not written: dvcyaml=None
+
+
+def live_logger(live_dir: Path, resume: bool) -> DVCLiveLogger:
+    """DVCLive's Lightning logger writing only into ``live_dir``: no ``dvc.yaml`` of its own,
+    no experiment commit, no report; ``resume`` appends to an interrupted run's files."""
+    return DVCLiveLogger(experiment=StageLive(dir=str(live_dir), resume=resume, save_dvc_exp=False,
+                                              dvcyaml=None, report=None))
+
+
+# DVCLive's names of the module's metrics (it turns ``val_loss`` into ``val/loss``)
+LIVE_NAMES = {"epoch": "epoch", "train_loss": "train/loss", "val_loss": "val/loss", "val_loss_h": "val/loss_h",
+              "horizon": "horizon", "lr": "lr"}
+
+
+def read_curve(live_dir: Path | str) -> List[Dict[str, float]]:
+    """One row of :data:`CURVE_COLUMNS` per epoch from a DVCLive directory's
+    ``plots/metrics/*.tsv`` (joined on DVCLive's ``step``, the optimizer step)."""
+    metrics = Path(live_dir) / "plots" / "metrics"
+    by_step: Dict[int, Dict[str, float]] = {}
+    for column in CURVE_COLUMNS:
+        live_name = LIVE_NAMES[column]
+        with open(metrics / f"{live_name}.tsv", newline="") as fh:
+            for rec in csv.DictReader(fh, delimiter="\t"):
+                by_step.setdefault(int(rec["step"]), {})[column] = float(rec[live_name.rsplit("/", 1)[-1]])
+    return [{c: int(by_step[s][c]) if c in ("epoch", "horizon") else by_step[s][c] for c in CURVE_COLUMNS}
+            for s in sorted(by_step)]
 
 
 def write_curve(path: Path | str, rows: Sequence[Dict[str, float]], extra: Optional[Dict[str, Any]] = None) -> None:
@@ -98,9 +147,9 @@ def run_key(params: Params, name: str, blocks_dir: Path, seed: int) -> str:
 
 @contextlib.contextmanager
 def quiet_lightning() -> Iterator[None]:
-    """Silence Lightning's start-up banners and the num_workers hint (num_workers=0 is
+    """Silence Lightning's start-up banners, DVCLive's info lines and the num_workers hint (num_workers=0 is
     deliberate: batches are gathered in one index, workers would only add IPC)."""
-    loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric")]
+    loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric", "dvclive")]
     levels = [lg.level for lg in loggers]
     for lg in loggers:
         lg.setLevel(logging.WARNING)
@@ -109,6 +158,7 @@ def quiet_lightning() -> Iterator[None]:
             warnings.filterwarnings("ignore", message=".*does not have many workers.*")
             warnings.filterwarnings("ignore", message=".*Checkpoint directory.*exists and is not empty.*")
             warnings.filterwarnings("ignore", message=".*treespec, LeafSpec.*")
+            warnings.filterwarnings("ignore", message=".*smaller than the logging interval.*")
             yield
     finally:
         for lg, level in zip(loggers, levels):
@@ -116,9 +166,10 @@ def quiet_lightning() -> Iterator[None]:
 
 
 def make_trainer(curriculum: Curriculum, callbacks: Sequence[pl.Callback] = (),
-                 ckpt_dir: Optional[Path] = None) -> pl.Trainer:
+                 ckpt_dir: Optional[Path] = None, logger: Optional[DVCLiveLogger] = None) -> pl.Trainer:
     """The Trainer of every training run: CPU, deterministic, quiet, ``curriculum.total_epochs``
-    epochs, no sanity validation; with ``ckpt_dir`` a ``last.ckpt`` after every epoch."""
+    epochs, no sanity validation; with ``ckpt_dir`` a ``last.ckpt`` after every epoch; metrics
+    (logged once per epoch by the module) to ``logger``."""
     extra: List[pl.Callback] = []
     if ckpt_dir is not None:
         # save_top_k=1 without a monitor keeps the newest epoch; Lightning only refreshes
@@ -127,7 +178,7 @@ def make_trainer(curriculum: Curriculum, callbacks: Sequence[pl.Callback] = (),
                                      enable_version_counter=False))
     return pl.Trainer(
         max_epochs=curriculum.total_epochs, accelerator="cpu", devices=1, deterministic=True,
-        logger=False, enable_progress_bar=False, enable_model_summary=False,
+        logger=logger if logger is not None else False, enable_progress_bar=False, enable_model_summary=False,
         enable_checkpointing=ckpt_dir is not None, num_sanity_val_steps=0,
         callbacks=[curriculum, *callbacks, *extra],
     )
@@ -151,10 +202,13 @@ def train_variant(
     resume: bool = True,
     cache_dir: Path | str | None = None,
     progress: bool = False,
+    live_dir: Path | str | None = None,
+    position: int = 0,
 ) -> Dict[str, Any]:
     """Train variant ``name`` for ``seed``; save ``out_dir/model.pt`` and ``out_dir/curve.csv``.
 
-    ``progress`` prints one line per epoch to stderr (the stage; tuning keeps it off).
+    ``progress`` shows a tqdm bar over the epochs on stderr (at ``position``; the stage;
+    tuning keeps it off).  ``live_dir`` receives the run's DVCLive directory (None: not kept).
     ``callbacks`` are added to the Trainer (e.g. an Optuna pruning callback monitoring
     ``val_loss_h``).  ``resume``: continue from a matching checkpoint in ``cache_dir``
     (default ``.cache/train``); False starts afresh.
@@ -183,14 +237,15 @@ def train_variant(
         shutil.rmtree(ckpt_dir)
     last = ckpt_dir / "last.ckpt"
     resumed = resume and last.exists()
+    run_live = ckpt_dir / "live"
 
     start = time.perf_counter()
     with quiet_lightning():
         pl.seed_everything(seed, workers=True, verbose=False)
         model = build_model(cfg.arch, train_set.block_size)
         module = DynamicsModule(model, curriculum.phases[0].lr, curriculum.phases[0].weight_decay, H)
-        recorder = CurveRecorder(f"{name} seed {seed}", progress=progress)
-        trainer = make_trainer(curriculum, [recorder, *callbacks], ckpt_dir)
+        bar = [EpochBar(f"{name} seed {seed}", position)] if progress else []
+        trainer = make_trainer(curriculum, [*bar, *callbacks], ckpt_dir, live_logger(run_live, resumed))
         trainer.fit(
             module,
             train_dataloaders=window_loader(train_set, tc.batch_size, shuffle_seed=seed),
@@ -202,8 +257,8 @@ def train_variant(
             f"models.{name} seed {seed}: stopped after epoch {trainer.current_epoch} of "
             f"{curriculum.total_epochs}; resume from {last}"
         )
-    rows = recorder.rows
-    final = rows[-1]
+    rows = read_curve(run_live)
+    final = module.epoch_metrics()  # exact floats (DVCLive's files hold the logged float32)
     metrics = {
         "val_loss": final["val_loss_h"],
         "train_loss": final["train_loss"], "epochs": curriculum.total_epochs,
@@ -218,23 +273,49 @@ def train_variant(
     }
     save_model(out_dir, model, info)
     write_curve(out_dir / CURVE_FILE, rows)
+    if live_dir is not None:
+        shutil.rmtree(live_dir, ignore_errors=True)
+        shutil.copytree(run_live, live_dir)
     shutil.rmtree(ckpt_dir, ignore_errors=True)
     return {**metrics, "curve": rows}
 
 
+def _train_one(job: Dict[str, Any]) -> Dict[str, Any]:
+    """One seed's :func:`train_variant` in a worker process (``train.num_threads`` threads)."""
+    return train_variant(**job)
+
+
 def train_seeds(
-    params: Params, name: str, blocks_dir: Path | str, model_dir: Path | str, curve_path: Path | str,
+    params: Params, name: str, blocks_dir: Path | str, model_dir: Path | str, live_root: Path | str,
+    workers: Optional[int] = None,
 ) -> Dict[int, Dict[str, Any]]:
-    """:func:`train_variant` for every seed of ``train.seeds`` into ``model_dir/seed<s>/``;
-    the first seed's curve is also written to ``curve_path`` (the DVC plot)."""
+    """:func:`train_variant` for every seed of ``train.seeds`` into ``model_dir/seed<s>/``, its
+    DVCLive directory into ``live_root/seed<s>/`` (the DVC metrics and plots).
+
+    The seeds run in ``workers`` (default ``train.workers``) spawned processes of
+    ``train.num_threads`` threads each; a seed's run does not depend on the process it runs
+    in, so every worker count gives the same files.
+    """
     if name not in params.models:
         raise KeyError(f"models.{name}: no such model variant (have {', '.join(params.models)})")
     seeds = params.train.seeds
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"train.seeds: needs at least one seed and no duplicates, got {seeds}")
-    results = {}
-    for seed in params.train.seeds:
-        results[seed] = train_variant(params, name, blocks_dir, Path(model_dir) / f"seed{seed}", seed,
-                                      progress=True)
-    write_curve(curve_path, results[params.train.seeds[0]]["curve"])
-    return results
+    workers = min(params.train.workers if workers is None else workers, len(seeds))
+    if workers < 1:
+        raise ValueError(f"train.workers: must be >= 1, got {workers}")
+    jobs = [dict(params=params, name=name, blocks_dir=blocks_dir, out_dir=Path(model_dir) / f"seed{seed}",
+                 seed=seed, progress=True, live_dir=Path(live_root) / f"seed{seed}", position=i % workers)
+            for i, seed in enumerate(seeds)]
+    # seed i runs in worker i % workers; worker 0 is this process (already imported: a
+    # spawned worker spends seconds importing torch and Lightning while this one trains)
+    mine = [job for job in jobs if job["position"] == 0]
+    if workers == 1:
+        return {job["seed"]: _train_one(job) for job in mine}
+    # spawn, not fork: a forked OpenMP/torch thread pool can deadlock the child
+    ctx = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(workers - 1, mp_context=ctx) as pool:
+        futures = {job["seed"]: pool.submit(_train_one, job) for job in jobs if job["position"] != 0}
+        results = {job["seed"]: _train_one(job) for job in mine}
+        results.update({seed: f.result() for seed, f in futures.items()})
+    return {seed: results[seed] for seed in seeds}

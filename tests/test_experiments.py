@@ -1,0 +1,76 @@
+"""DVC experiments on a git-initialised copy of the project (test profile): DVCLive's
+metrics and plots of training, ``dvc exp run -S`` against the baseline, and the data
+source switched by params alone."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from pipeline.config import PROJECT_ROOT, write_profiled_params
+from pipeline.dvcgen import is_current
+
+COPY = ["pipeline", "stages", "conf", "dvc.yaml", "pyproject.toml", ".dvc/config", ".dvcignore", ".gitignore"]
+TARGET = "evaluate@lstm_lr_c"
+
+
+def _run(cmd, cwd, env):
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
+    return proc.stdout
+
+
+def test_dvc_yaml_lists_are_generated_from_params():
+    assert is_current(PROJECT_ROOT), "dvc.yaml is stale: run python -m pipeline.dvcgen"
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory):
+    root = tmp_path_factory.mktemp("exp")
+    for item in COPY:
+        src = PROJECT_ROOT / item
+        if not src.exists():
+            continue
+        dst = root / item
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.is_dir():
+            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy2(src, dst)
+    write_profiled_params(PROJECT_ROOT, ["test"], root / "params.yaml")
+    env = dict(os.environ, PYTHONPATH=str(root), DVC_NO_ANALYTICS="1", GIT_AUTHOR_NAME="t",
+               GIT_AUTHOR_EMAIL="t@t", GIT_COMMITTER_NAME="t", GIT_COMMITTER_EMAIL="t@t")
+    _run(["git", "init", "-q"], root, env)
+    _run([sys.executable, "-m", "pipeline.dvcgen"], root, env)  # the profile's seeds
+    _run([sys.executable, "-m", "dvc", "repro", TARGET], root, env)
+    _run(["git", "add", "-A"], root, env)
+    _run(["git", "commit", "-qm", "baseline"], root, env)
+    return root, env
+
+
+@pytest.mark.slow
+def test_exp_run_compares_with_the_baseline(project):
+    root, env = project
+    dvc = [sys.executable, "-m", "dvc"]
+    plots = _run([*dvc, "plots", "show", "--json"], root, env)
+    shown = json.loads(plots)
+    assert any("training_curves" in k for k in shown), list(shown)
+    _run([*dvc, "exp", "run", "-S", "models.lstm_lr_c.gamma=0.3", TARGET], root, env)
+    exps = json.loads(_run([*dvc, "exp", "show", "--json"], root, env))
+    runs = []
+    for entry in exps:
+        for rev in [entry, *[e for ex in (entry.get("experiments") or []) for e in ex.get("revs", [])]]:
+            data = rev.get("data") or {}
+            gamma = data["params"]["params.yaml"]["data"]["models"]["lstm_lr_c"]["gamma"]
+            metrics = data.get("metrics", {})
+            live = metrics[f"plots/train/lstm_lr_c/seed0/metrics.json"]["data"]
+            test = metrics["metrics/evaluate/lstm_lr_c.json"]["data"]
+            runs.append((gamma, live["val"]["loss_h"], test))
+    gammas = sorted(r[0] for r in runs)
+    assert gammas == [0.3, 0.5], runs
+    by_gamma = {g: (v, t) for g, v, t in runs}
+    assert by_gamma[0.3][0] != by_gamma[0.5][0]  # the experiment trained anew
+    assert any(k.startswith("test_mse") for k in by_gamma[0.3][1]), by_gamma[0.3][1]
