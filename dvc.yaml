@@ -71,7 +71,7 @@ stages:
       - pipeline/config.py
       - pipeline/data
       - pipeline/evaluation/embedding.py
-      - data/trials
+      - data/${preprocess.source}   # data/trials (collect) | data/recordings: -S preprocess.source=recordings
     params:
       - preprocess
       - seed                 # t-SNE random_state, recordings' train/val draw
@@ -100,8 +100,7 @@ stages:
         - preprocess.block_size
       outs:
         - models/${key}
-        - plots/train/${key}:       # every seed's DVCLive dir (top-level metrics / training_curves)
-            cache: false
+        - plots/train/${key}        # every seed's DVCLive dir (top-level metrics / training_curves); cached: exp show reads it per revision
 
   evaluate:
     foreach: ${models}

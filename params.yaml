@@ -134,12 +134,12 @@ classes:
     trials: {train: 0, val: 0, test_repetitions: 2}
 
 preprocess:
-  source: sim                # sim | recordings (imported with python -m pipeline.recordings import)
+  source: trials             # preprocess reads data/<source>: trials (simulated by collect) | recordings
+                             # (python -m pipeline.recordings import SRC data/recordings); the stage's DVC dependency follows
   block_size: 10             # M: 10 steps = 50 ms
   history_blocks: 5          # blocks of context before the first prediction
   max_horizon: 15            # future blocks kept per sample (0.75 s)
   recordings:
-    dir: data/recordings
     roles: {carrot: seen, potato: unseen}
     val_fraction: 0.3
   embedding:                 # the paper's Fig. 2: t-SNE of D1 = {p, f_s} vs D2 = {p, f_s, f_r}

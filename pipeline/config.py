@@ -167,7 +167,6 @@ class CollectConfig:
 class RecordingsConfig:
     """Real recordings imported by ``python -m pipeline.recordings import``."""
 
-    dir: str = "data/recordings"
     roles: Dict[str, str] = _f(factory=dict)  # object name -> seen | unseen
     val_fraction: float = _f(0.3, ge=0, lt=1)  # of the seen trials, to validation
 
@@ -187,7 +186,7 @@ class EmbeddingConfig:
 
 @dataclass
 class PreprocessConfig:
-    source: str = _f("sim", choices=("sim", "recordings"))
+    source: str = _f("trials", choices=("trials", "recordings"))  # preprocess reads data/<source>
     block_size: int = _f(10, ge=1)  # M, steps per block
     history_blocks: int = _f(5, ge=1)  # blocks of history fed to the model before predicting
     max_horizon: int = _f(15, ge=1)  # future blocks kept per sample (evaluation needs 15)
@@ -373,7 +372,7 @@ def _check_rules(p: Params) -> None:
                 f"(sim.knife_length = {p.sim.knife_length} m)"
             )
     seen = [n for n, c in p.classes.items() if c.split == "seen"]
-    if p.preprocess.source == "sim":
+    if p.preprocess.source == "trials":
         if not seen:
             raise ParamsError("classes: no class has split 'seen'; nothing to train on")
         for key, total in (("train", p.collect.train_trials), ("val", p.collect.val_trials)):

@@ -27,6 +27,24 @@ def test_dvc_yaml_lists_are_generated_from_params():
     assert is_current(PROJECT_ROOT), "dvc.yaml is stale: run python -m pipeline.dvcgen"
 
 
+@pytest.mark.parametrize("source", ["trials", "recordings"])
+def test_preprocess_depends_on_the_source_of_params(tmp_path, monkeypatch, source):
+    from dvc.repo import Repo
+
+    shutil.copy2(PROJECT_ROOT / "dvc.yaml", tmp_path / "dvc.yaml")
+    import yaml
+
+    write_profiled_params(PROJECT_ROOT, ["test"], tmp_path / "params.yaml")
+    params = yaml.safe_load((tmp_path / "params.yaml").read_text())
+    params["preprocess"]["source"] = source
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    monkeypatch.chdir(tmp_path)  # DVC resolves stage names from the working directory
+    repo = Repo.init(tmp_path, no_scm=True)
+    (stage,) = repo.stage.collect("preprocess")
+    data = [str(d.def_path) for d in stage.deps if str(d.def_path).startswith("data/")]
+    assert data == [f"data/{source}"]
+
+
 @pytest.fixture(scope="module")
 def project(tmp_path_factory):
     root = tmp_path_factory.mktemp("exp")
@@ -55,18 +73,20 @@ def project(tmp_path_factory):
 def test_exp_run_compares_with_the_baseline(project):
     root, env = project
     dvc = [sys.executable, "-m", "dvc"]
-    plots = _run([*dvc, "plots", "show", "--json"], root, env)
-    shown = json.loads(plots)
-    assert any("training_curves" in k for k in shown), list(shown)
+    shown = json.loads(_run([*dvc, "plots", "show", "--json"], root, env))["data"]
+    values = shown["training_curves"][0]["content"]["data"]["values"]
+    drawn = {v["filename"] for v in values}  # only lstm_lr_c ran
+    assert drawn == {"lstm_lr_c/seed0/plots/metrics/train/loss.tsv", "lstm_lr_c/seed0/plots/metrics/val/loss.tsv"}
+    assert len(values) == 2 * 2  # 2 epochs of the test profile, train and val
     _run([*dvc, "exp", "run", "-S", "models.lstm_lr_c.gamma=0.3", TARGET], root, env)
     exps = json.loads(_run([*dvc, "exp", "show", "--json"], root, env))
     runs = []
-    for entry in exps:
+    for entry in (e for e in exps if e["rev"] != "workspace"):  # the baseline commit and its experiments
         for rev in [entry, *[e for ex in (entry.get("experiments") or []) for e in ex.get("revs", [])]]:
             data = rev.get("data") or {}
             gamma = data["params"]["params.yaml"]["data"]["models"]["lstm_lr_c"]["gamma"]
             metrics = data.get("metrics", {})
-            live = metrics[f"plots/train/lstm_lr_c/seed0/metrics.json"]["data"]
+            live = metrics["plots/train/lstm_lr_c/seed0/metrics.json"]["data"]
             test = metrics["metrics/evaluate/lstm_lr_c.json"]["data"]
             runs.append((gamma, live["val"]["loss_h"], test))
     gammas = sorted(r[0] for r in runs)

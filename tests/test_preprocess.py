@@ -104,7 +104,7 @@ def test_outputs_round_trip(params, tmp_path):
         np.testing.assert_array_equal(d.blocks, res.splits[split].blocks)
     meta = json.loads((out / "meta.json").read_text())
     assert meta["block_size"] == M and meta["history_blocks"] == params.preprocess.history_blocks
-    assert meta["max_horizon"] == params.preprocess.max_horizon and meta["source"] == "sim"
+    assert meta["max_horizon"] == params.preprocess.max_horizon and meta["source"] == "trials"
     assert meta["splits"]["train"]["trials"] == 3
     assert meta["splits"]["train"]["classes"]["apple"] == {"trials": 2, "blocks": 40 + 43}
     assert meta["splits"]["test"]["classes"]["cheese"]["trials"] == 1
@@ -173,23 +173,23 @@ def test_wrong_sampling_period_is_an_error(params, tmp_path):
 
 def test_recordings_source_assigns_roles_and_splits_from_params(tmp_path, caplog):
     p = load_params(PROJECT_ROOT, profiles=["test"], overrides=[
-        "preprocess.source=recordings", f"preprocess.recordings.dir={tmp_path / 'rec'}",
+        "preprocess.source=recordings",
         "preprocess.recordings.val_fraction=0.3", "preprocess.recordings.roles={carrot: seen, potato: unseen}"])
     trials = [synthetic_trial(f"06_05_{k:02d}", "carrot", 300, k) for k in range(10)]
     trials += [synthetic_trial(f"12_05_{k:02d}", "potato", 300, 20 + k) for k in range(3)]
     trials += [synthetic_trial("12_05_25", "unknown", 300, 40)]
     for tr in trials:  # recordings carry no role/split: params decide
         tr.meta = {k: v for k, v in tr.meta.items() if k not in ("role", "split")} | {"source": "recording"}
-    _write(tmp_path / "rec", trials)
-    assert trials_dir_for(p, tmp_path) == tmp_path / "rec"
+    _write(tmp_path / "data" / "recordings", trials)
+    assert trials_dir_for(p, tmp_path) == tmp_path / "data" / "recordings"
     with caplog.at_level(logging.WARNING):
-        kept, _ = load_trial_blocks(p, trials_dir_for(p))
+        kept, _ = load_trial_blocks(p, trials_dir_for(p, tmp_path))
     assert "unknown" in caplog.text and all(t.object_class != "unknown" for t in kept)
     split = {t.trial_id: (t.role, t.split) for t in kept}
     carrot = [s for tid, s in split.items() if tid.startswith("06_05")]
     assert sorted(carrot).count(("seen", "val")) == 3 and sorted(carrot).count(("seen", "train")) == 7
     assert all(split[f"12_05_{k:02d}"] == ("unseen", "test") for k in range(3))
-    again, _ = load_trial_blocks(p, trials_dir_for(p))
+    again, _ = load_trial_blocks(p, trials_dir_for(p, tmp_path))
     assert {t.trial_id: t.split for t in again} == {t: s[1] for t, s in split.items()}  # deterministic
 
 

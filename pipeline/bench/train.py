@@ -8,6 +8,11 @@ is the real training path (:class:`DynamicsModule` + :class:`Curriculum` +
 the same model, loss, optimizer and batches without Lightning, one epoch right after each
 Lightning epoch.  Both include validation.  ``epoch_s`` is the fastest timed epoch (the
 least disturbed by other processes); the overhead ratio is the median of adjacent pairs.
+
+``--seeds N`` (default 3) then times :func:`train_seeds` of N seeds on the same data
+(variant ``lstm``, ``train.horizon`` epochs each, validation, DVCLive logging and process
+start-up included) with 1 worker and with ``train.workers``: the throughput is
+seeds x epochs x train windows per wall-clock second.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from pipeline.data.datasets import BlockWindows, window_loader
 from pipeline.models.curriculum import Curriculum, Phase
 from pipeline.models.module import DynamicsModule, multistep_loss
 from pipeline.models.registry import build_model
-from pipeline.models.train import VAL_BATCH, make_trainer, quiet_lightning
+from pipeline.models.train import VAL_BATCH, make_trainer, quiet_lightning, train_seeds
 
 PAPER_TRAIN_BLOCKS, PAPER_TRAIN_TRIALS = 21_000, 34
 PAPER_VAL_BLOCKS, PAPER_VAL_TRIALS = 9_000, 15
@@ -38,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", type=int, default=3, help="timed epochs per loop (after one warm-up)")
     parser.add_argument("--batch-size", type=int, default=0, help="0 = train.batch_size of params.yaml")
     parser.add_argument("--scale", type=float, default=1.0, help="fraction of the paper's data size")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds trained together (0 = skip that part)")
 
 
 def _write_split(path: Path, n_blocks: int, n_trials: int, M: int, rng: np.random.Generator) -> None:
@@ -101,7 +107,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
 
         torch.manual_seed(0)
         plain_model = build_model(args.arch, M)
-        opt = torch.optim.Adam(plain_model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        opt = torch.optim.Adam(plain_model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
         timer = _InterleavedTimer(_plain_loop(plain_model, opt, window_loader(train_set, batch, shuffle_seed=0),
                                               window_loader(val_set, VAL_BATCH)))
         with quiet_lightning():
@@ -112,6 +118,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         # min over epochs: the least disturbed by other load; the ratio pairs adjacent epochs
         lightning_s, plain_s = min(timer.lightning_s[1:]), min(timer.plain_s[1:])
         ratio = float(np.median(np.array(timer.lightning_s[1:]) / np.array(timer.plain_s[1:])))
+        seeds = _seeds_throughput(args, d, len(train_set)) if args.seeds > 0 else {}
     steps = -(-len(train_set) // batch)
     return {
         "arch": args.arch, "batch_size": batch, "train_windows": len(train_set), "val_windows": len(val_set),
@@ -120,7 +127,30 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         "lightning_overhead_ratio": ratio,
         "ms_per_step": 1e3 * lightning_s / steps,
         "paper_training_min": lightning_s * (tc.epochs_per_horizon * (H - 1) + tc.final_epochs) / 60,
+        **seeds,
     }
+
+
+def _seeds_throughput(args: argparse.Namespace, blocks: Path, train_windows: int) -> Dict[str, Any]:
+    """Wall-clock seconds of :func:`train_seeds` for ``args.seeds`` seeds with 1 worker and
+    with ``train.workers``, as seeds x windows per second."""
+    (blocks / "stats.json").write_text("{}")
+    # variant lstm (one phase at H): train.horizon epochs
+    params = load_params(PROJECT_ROOT, overrides=[
+        f"train.seeds=[{','.join(str(s) for s in range(args.seeds))}]",
+        "train.epochs_per_horizon=1", "train.final_epochs=1",
+    ] + ([f"train.batch_size={args.batch_size}"] if args.batch_size else []))
+    epochs = params.train.epochs_per_horizon * (params.train.horizon - 1) + params.train.final_epochs
+    out: Dict[str, Any] = {"seeds": args.seeds, "seed_epochs": epochs, "workers": params.train.workers}
+    for workers in sorted({1, params.train.workers}):
+        with tempfile.TemporaryDirectory() as tmp:
+            t = time.perf_counter()
+            train_seeds(params, "lstm", blocks, Path(tmp) / "models", Path(tmp) / "live", workers=workers,
+                        cache_dir=Path(tmp) / "cache", progress=False)
+            wall = time.perf_counter() - t
+        out[f"seeds_wall_s_w{workers}"] = wall
+        out[f"seed_windows_per_s_w{workers}"] = args.seeds * epochs * train_windows / wall
+    return out
 
 
 def describe(r: Dict[str, Any]) -> str:
@@ -132,4 +162,7 @@ def describe(r: Dict[str, Any]) -> str:
         f"  plain PyTorch loop:            {r['plain_epoch_s']:.2f} s",
         f"  Lightning overhead ratio:      {r['lightning_overhead_ratio']:.2f}",
         f"  one variant at the paper's 60 epochs: ~{r['paper_training_min']:.1f} min",
+        *([f"  {r['seeds']} seeds x {r['seed_epochs']} epochs (train_seeds, lstm, incl. validation, logging, start-up):"]
+          + [f"    {w} worker(s): {r[f'seeds_wall_s_w{w}']:.1f} s wall = {r[f'seed_windows_per_s_w{w}']:.0f} "
+             f"seeds x windows/s" for w in sorted({1, r['workers']})] if r.get("seeds") else []),
     ])

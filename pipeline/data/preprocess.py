@@ -9,7 +9,7 @@ cuts each into non-overlapping blocks of M steps with :func:`block_features`, fi
 - ``stats.json`` (the Normalizer), ``meta.json`` (block size, counts, classes, skipped trials).
 
 Trials:
-- ``source: sim``: split and role come from each trial's meta (written by ``collect``);
+- ``source: trials``: split and role come from each trial's meta (written by ``collect``);
 - ``source: recordings``: roles from ``preprocess.recordings.roles`` (object -> seen/unseen),
   objects without a role are skipped with a warning; seen trials go to train/val by
   ``val_fraction`` (deterministic, seeded by ``seed`` and the object), unseen ones to test.
@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 
 SPLITS = ("train", "val", "test")
 ROLES = ("seen", "unseen")
-SIM_TRIALS_DIR = "data/trials"
+DATA_DIR = "data"  # the trials of preprocess.source are in data/<source>
 
 
 class PreprocessError(ValueError):
@@ -94,11 +94,9 @@ class PreprocessResult:
 
 
 def trials_dir_for(params: Params, root: Path | str = ".") -> Path:
-    """Where the stage reads trials: ``data/trials`` (sim) or ``preprocess.recordings.dir``."""
-    root = Path(root)
-    if params.preprocess.source == "recordings":
-        return root / params.preprocess.recordings.dir
-    return root / SIM_TRIALS_DIR
+    """Where the stage reads trials: ``data/<preprocess.source>`` (``data/trials``, the
+    simulated trials, or ``data/recordings``; dvc.yaml's dependency is the same path)."""
+    return Path(root) / DATA_DIR / params.preprocess.source
 
 
 # --------------------------------------------------------------------------- loading

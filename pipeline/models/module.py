@@ -41,7 +41,9 @@ class DynamicsModule(pl.LightningModule):
         self._train_sum, self._train_n = torch.zeros(()), 0
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
-        return torch.optim.Adam(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+        # foreach: one multi-tensor update instead of a Python loop over the parameters (the
+        # same numbers, bit for bit; ~20% of a step at these small sizes)
+        return torch.optim.Adam(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay, foreach=True)
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
         history, future, _ = batch

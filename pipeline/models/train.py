@@ -287,7 +287,7 @@ def _train_one(job: Dict[str, Any]) -> Dict[str, Any]:
 
 def train_seeds(
     params: Params, name: str, blocks_dir: Path | str, model_dir: Path | str, live_root: Path | str,
-    workers: Optional[int] = None,
+    workers: Optional[int] = None, cache_dir: Path | str | None = None, progress: bool = True,
 ) -> Dict[int, Dict[str, Any]]:
     """:func:`train_variant` for every seed of ``train.seeds`` into ``model_dir/seed<s>/``, its
     DVCLive directory into ``live_root/seed<s>/`` (the DVC metrics and plots).
@@ -305,7 +305,8 @@ def train_seeds(
     if workers < 1:
         raise ValueError(f"train.workers: must be >= 1, got {workers}")
     jobs = [dict(params=params, name=name, blocks_dir=blocks_dir, out_dir=Path(model_dir) / f"seed{seed}",
-                 seed=seed, progress=True, live_dir=Path(live_root) / f"seed{seed}", position=i % workers)
+                 seed=seed, progress=progress, live_dir=Path(live_root) / f"seed{seed}", position=i % workers,
+                 cache_dir=cache_dir)
             for i, seed in enumerate(seeds)]
     # seed i runs in worker i % workers; worker 0 is this process (already imported: a
     # spawned worker spends seconds importing torch and Lightning while this one trains)
