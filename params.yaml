@@ -31,8 +31,6 @@ sim:
 collect:
   seed: 0
   test_ka: [0.002, 0.003, 0.005]   # test split: test_repetitions x these Ka values per class
-  train_trials: 34
-  val_trials: 15
   gain_mix: {object: 0.4, class: 0.4, general: 0.2}
   general_gains:             # "parameters that could accommodate all the classes"
     kp: [2.0, 2.0, 2.0]
@@ -41,7 +39,7 @@ collect:
     saw_amplitude: 0.015
     saw_frequency: 0.5
 
-classes:
+classes:                     # each class's trials.train / trials.val add up to the splits (paper: 34 / 15)
   banana:
     split: seen
     shape: cylinder

@@ -3,8 +3,6 @@
 sim:
   collect_timeout_s: 6.0
 collect:
-  train_trials: 6
-  val_trials: 3
   test_ka: [0.003]
 classes:
   banana: {trials: {train: 1, val: 1, test_repetitions: 1}}

@@ -128,17 +128,17 @@ class SimConfig:
     knife_height: float = _f(0.04, gt=0)
     knife_mass: float = _f(0.15, gt=0)
     start_clearance: float = _f(0.02, ge=0)  # knife edge starts this far above the object
-    collect_timeout_s: float = _f(40.0, gt=0)
+    collect_timeout_s: float = _f(60.0, gt=0)
     torque_stop_s: float = _f(0.5, ge=0)  # protective stop after this long at a torque limit
-    torque_limit_scale: float = _f(1.0, gt=0)  # scales the Panda's published torque limits
+    torque_limit_scale: float = _f(0.085, gt=0)  # scales the Panda's published torque limits
     torque_limit_ratio: float = _f(0.99, gt=0, le=1)  # |tau|/limit counted as "at the limit"
     # scene: the knife starts above the object's centre at (knife_x, knife_y)
-    knife_x: float = _f(0.5, gt=0)
+    knife_x: float = _f(0.4, gt=0)
     knife_y: float = _f(0.0)
     board_thickness: float = _f(0.02, gt=0)
     # force law (pipeline/sim/force_law.py, docs/materials.md)
     indent_factor: float = _f(0.02, gt=0)  # kappa: indentation stiffness = E kappa L_edge
-    xi_max: float = _f(2.0, ge=0)  # cap on the slice/push ratio xi (a real edge is not ideal)
+    xi_max: float = _f(1.0, ge=0)  # cap on the slice/push ratio xi (a real edge is not ideal)
     push_speed_floor: float = _f(1.0e-4, gt=0)  # m/s, floor of |v_push| in xi
     stick_stiffness: float = _f(3000.0, gt=0)  # N/m, the flanks' stick spring before slipping
     slice_filter_s: float = _f(0.05, gt=0)  # s, low-pass of the edge velocity in xi
@@ -152,14 +152,12 @@ class SimConfig:
 class CollectConfig:
     seed: int = _f(0, ge=0)
     test_ka: List[float] = _f(factory=lambda: [0.002, 0.003, 0.005], gt=0)
-    general_gains: GainSet = field(default_factory=GainSet)
+    general_gains: GainSet = field(default_factory=lambda: GainSet(ka=[0.003, 0.003, 0.003]))
     # fraction of train/val trials that use object-tuned, class and general gains
     gain_mix: Dict[str, float] = _f(
         factory=lambda: {"object": 0.4, "class": 0.4, "general": 0.2}
     )
     # expected totals (DESIGN §5); the per-class counts must add up to these
-    train_trials: int = _f(34, ge=0)
-    val_trials: int = _f(15, ge=0)
 
 
 # --------------------------------------------------------------------------- preprocess
@@ -167,7 +165,7 @@ class CollectConfig:
 class RecordingsConfig:
     """Real recordings imported by ``python -m pipeline.recordings import``."""
 
-    roles: Dict[str, str] = _f(factory=dict)  # object name -> seen | unseen
+    roles: Dict[str, str] = _f(factory=lambda: {"carrot": "seen", "potato": "unseen"})  # object name -> seen | unseen
     val_fraction: float = _f(0.3, ge=0, lt=1)  # of the seen trials, to validation
 
 
@@ -375,12 +373,8 @@ def _check_rules(p: Params) -> None:
     if p.preprocess.source == "trials":
         if not seen:
             raise ParamsError("classes: no class has split 'seen'; nothing to train on")
-        for key, total in (("train", p.collect.train_trials), ("val", p.collect.val_trials)):
-            got = sum(getattr(c.trials, key) for c in p.classes.values())
-            if got != total:
-                raise ParamsError(
-                    f"collect.{key}_trials: is {total} but classes.*.trials.{key} add up to {got}"
-                )
+        if split_totals(p)["train"] == 0:
+            raise ParamsError("classes.*.trials.train: add up to 0; nothing to train on")
     mix = p.collect.gain_mix
     if set(mix) != {"object", "class", "general"}:
         raise ParamsError("collect.gain_mix: needs exactly the keys object, class, general")
@@ -480,6 +474,12 @@ def params_from_layers(layers: Sequence[Any]) -> Params:
     _walk(params, "")
     _check_rules(params)
     return params
+
+
+def split_totals(params: "Params") -> Dict[str, int]:
+    """Simulated trials per split, summed over the classes' own ``trials`` (the one place
+    they are counted: adding a class is one block under ``classes:``)."""
+    return {key: sum(getattr(c.trials, key) for c in params.classes.values()) for key in ("train", "val")}
 
 
 def to_dict(obj: Any) -> Any:
