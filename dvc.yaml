@@ -158,6 +158,7 @@ stages:
         - pipeline/sim
         - pipeline/models
         - pipeline/evaluation/closed_loop.py
+        - pipeline/evaluation/animation.py
         - pipeline/config.py
         - pipeline/data/blocks.py
         - pipeline/data/normalise.py
@@ -171,6 +172,7 @@ stages:
         - preprocess.history_blocks
         - preprocess.block_size
         - train.num_threads
+        - report.sawing_classes   # trajectories.csv and <class>.gif of these classes
       metrics:
         - metrics/mpc/${key}.json
       outs:
@@ -183,6 +185,7 @@ stages:
       - pipeline/control
       - pipeline/sim
       - pipeline/evaluation/closed_loop.py
+      - pipeline/evaluation/animation.py
       - pipeline/config.py
       - pipeline/data/collect.py
       - pipeline/data/trial.py
@@ -192,6 +195,7 @@ stages:
       - classes
       - collect.general_gains
       - preprocess.block_size
+      - report.sawing_classes
     metrics:
       - metrics/mpc/tracking.json
     outs:

@@ -4,7 +4,8 @@
     python stages/mpc.py --baseline tracking     # the tracking controller, collect.general_gains
     python stages/mpc.py --baseline oracle       # the planner scored by the simulator (slow)
 
-Writes metrics/mpc/<name>.json and plots/mpc/<name>/ (trajectories.csv, trials.json).
+Writes metrics/mpc/<name>.json and plots/mpc/<name>/ (trajectories.csv, trials.json, and <class>.gif
+of the first trial of every class of report.sawing_classes).
 """
 
 import argparse

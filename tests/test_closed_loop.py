@@ -81,7 +81,7 @@ def test_saw_amplitude_is_half_the_peak_to_peak_in_contact():
 def test_trajectories_csv_has_the_report_format(tmp_path):
     results = [_result("cake", 0, "success", 1.0, 1.0, 1.0), _result("banana", 0, "success", 1.0, 1.0, 1.0),
                _result("eggplant", 2, "timeout", 1.0, None, 1.0)]
-    path = write_trajectories(results, tmp_path / "x" / "trajectories.csv")
+    path = write_trajectories(results, tmp_path / "x" / "trajectories.csv", ["cake", "eggplant"])
     rows = list(csv.reader(open(path)))
     assert tuple(rows[0]) == TRAJECTORY_COLUMNS == ("class", "trial", "t", "p_y", "p_z", "f_r_y", "f_r_z")
     assert {r[0] for r in rows[1:]} == {"cake", "eggplant"} and len(rows) == 1 + 2 * 20

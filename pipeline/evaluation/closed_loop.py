@@ -43,10 +43,10 @@ import torch
 from pipeline.config import Params
 from pipeline.control.cost import cutting_cost
 from pipeline.data.collect import stable_seed
+from pipeline.evaluation.animation import write_trial_gifs
 
 CONTROLLERS = ("mpc", "tracking", "oracle")
 METRIC_KEYS = ("success_rate", "mean_cost", "time_to_cut_s", "saw_amplitude_mm", "trials")
-TRAJECTORY_CLASSES = ("cake", "eggplant")  # the report's sawing figure (soft vs stiff)
 TRAJECTORY_COLUMNS = ("class", "trial", "t", "p_y", "p_z", "f_r_y", "f_r_z")
 DEFAULT_STATS = Path("data/blocks/stats.json")
 
@@ -343,8 +343,7 @@ def summarize(results: Sequence[TrialResult]) -> dict:
     return {"overall": _group(list(results)), "classes": {c: _group(rs) for c, rs in classes.items()}}
 
 
-def write_trajectories(results: Sequence[TrialResult], path: Path,
-                       classes: Sequence[str] = TRAJECTORY_CLASSES) -> Path:
+def write_trajectories(results: Sequence[TrialResult], path: Path, classes: Sequence[str]) -> Path:
     """CSV ``class, trial, t, p_y, p_z, f_r_y, f_r_z`` of the trials of ``classes``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -398,7 +397,8 @@ def run_mpc_stage(params: Params, name: str, controller: str = "mpc", root: Path
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     plots = root / "plots" / "mpc" / name
-    write_trajectories(results, plots / "trajectories.csv")
+    write_trajectories(results, plots / "trajectories.csv", params.report.sawing_classes)
+    write_trial_gifs(results, params, plots)  # plots/mpc/<name>/<class>.gif
     (plots / "trials.json").write_text(json.dumps(trial_table(results), indent=1) + "\n")
     print(f"{name}: timing {json.dumps(timing(results))}", file=sys.stderr)
     return metrics

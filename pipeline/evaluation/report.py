@@ -11,7 +11,8 @@ never filled in):
 * ``data/blocks/meta.json`` (data sizes).
 
 Outputs: ``reports/report.md``, ``reports/mse_vs_horizon.png``, ``reports/embedding.png``,
-``reports/sawing_<class>.png`` for each of ``report.sawing_classes``.  The report holds no
+``reports/sawing_<class>.png`` and ``reports/<model>_<class>.gif`` (from ``plots/mpc/<model>/<class>.gif``)
+for each of ``report.sawing_classes``.  The report holds no
 time stamp: the same inputs give byte-identical files.
 """
 
@@ -21,10 +22,10 @@ import csv
 import json
 import re
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Optional, Sequence
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -156,6 +157,7 @@ class RunFiles:
     embedding_png: Optional[Path]
     blocks_meta: Optional[dict]
     test_horizon: Optional[int] = None
+    gifs: Dict[Tuple[str, str], Path] = field(default_factory=dict)  # (model, class) -> plots/mpc/<model>/<class>.gif
 
 
 def _test_horizon(variants: Sequence[Variant]) -> Optional[int]:
@@ -206,6 +208,8 @@ def load_run(params: Params, root: Path | str) -> RunFiles:
         embedding=read_json(root / "metrics" / "embedding.json"),
         embedding_png=png if png.exists() else None,
         blocks_meta=read_json(root / "data" / "blocks" / "meta.json"),
+        gifs={(v.name, c): root / "plots" / "mpc" / v.name / f"{c}.gif" for v in variants + [mpc_baseline]
+              for c in params.report.sawing_classes if (root / "plots" / "mpc" / v.name / f"{c}.gif").exists()},
     )
     run.test_horizon = _test_horizon(variants + [eval_baseline])
     return run
@@ -403,6 +407,22 @@ def first_trial(traj: Dict[str, List[str]], class_name: str) -> Optional[figures
     return figures.Trajectory("", t[order], col("p_y"), col("p_z"))
 
 
+def _gif_lines(run: RunFiles, cls: str, out_dir: Path) -> List[str]:
+    """The closed-loop GIFs of ``cls`` (first trial; knife, cross-section, force), one per model."""
+    shown = []
+    for v in run.variants + [run.mpc_baseline]:
+        gif = run.gifs.get((v.name, cls))
+        if gif is not None:
+            shutil.copyfile(gif, out_dir / f"{v.name}_{cls}.gif")
+            shown.append(f"![{v.label}: {cls}]({v.name}_{cls}.gif)")
+    if not shown:
+        return []
+    return [f"{cls}, first trial as an animation (blade plane: knife, object cross-section with the cut part "
+            "shaded light, reference force f_r): " + ", ".join(v.label for v in run.variants + [run.mpc_baseline]
+                                                           if (v.name, cls) in run.gifs) + ".", "",
+            " ".join(shown), ""]
+
+
 def _sawing_section(params: Params, run: RunFiles, out_dir: Path) -> List[str]:
     lines = ["## Sawing trajectories (Fig. 4)", ""]
     rows_v = run.variants + [run.mpc_baseline]
@@ -422,6 +442,7 @@ def _sawing_section(params: Params, run: RunFiles, out_dir: Path) -> List[str]:
         figures.sawing_trajectories(cls, trajs, out_dir / name)
         lines += [f"{cls} (first trial of each model): p_y relative to the sawing centre, p_z above the board.",
                   "", f"![sawing {cls}]({name})", ""]
+        lines += _gif_lines(run, cls, out_dir)
         if missing:
             lines += [f"{NOT_RUN}: {', '.join(missing)}", ""]
     return lines
