@@ -484,8 +484,8 @@ def split_totals(params: "Params") -> Dict[str, int]:
 
 def to_dict(obj: Any) -> Any:
     """A plain-dict copy of a params (sub)tree, for metadata and JSON."""
-    if dataclasses.is_dataclass(obj):
-        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
     if isinstance(obj, dict):
         return {k: to_dict(v) for k, v in obj.items()}
     if isinstance(obj, list):

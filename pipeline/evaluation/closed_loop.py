@@ -39,6 +39,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from pipeline.config import Params
 from pipeline.control.cost import cutting_cost
@@ -289,31 +290,37 @@ def run_closed_loop(
     ``data/blocks/stats.json``) are needed by ``mpc``.  ``workers`` processes (default
     ``mpc.workers``; spawn, each with its own pybullet DIRECT client and one torch thread)
     run independent trials; the results, in :func:`plan_trials` order, do not depend on it.
-    ``progress`` prints one line per finished trial to stderr.
+    ``progress`` shows a tqdm bar over the trials on stderr (and one line per finished trial).
     """
     specs = plan_trials(params, classes, trials_per_class)
+    bar = tqdm(total=len(specs), desc=f"closed loop {controller}", unit="trial", file=sys.stderr,
+               disable=not progress)
     n_workers = max(1, min(params.mpc.workers if workers is None else int(workers), len(specs)))
     if n_workers == 1:
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # the same arithmetic as in a worker
         runner = TrialRunner(params, controller, model_dir, stats_path)
         try:
-            return [_report(runner.run(s), i, len(specs), progress) for i, s in enumerate(specs)]
+            return [_report(runner.run(s), bar) for s in specs]
         finally:
+            bar.close()
             runner.close()
             torch.set_num_threads(threads)
     TrialRunner(params, controller, model_dir, stats_path)  # fail on bad input before spawning
     ctx = mp.get_context("spawn")
     with ctx.Pool(n_workers, initializer=_init_worker, initargs=(params, controller, model_dir, stats_path)) as pool:
-        return [_report(r, i, len(specs), progress)
-                for i, r in enumerate(pool.imap(_run_in_worker, specs, chunksize=1))]
+        try:
+            return [_report(r, bar) for r in pool.imap(_run_in_worker, specs, chunksize=1)]
+        finally:
+            bar.close()
 
 
-def _report(r: TrialResult, i: int, n: int, progress: bool) -> TrialResult:
-    if progress:
-        print(f"[{i + 1}/{n}] {r.controller} {r.class_name} #{r.trial}: {r.outcome} after {r.time_s:.2f} s "
-              f"simulated, cost {r.mean_cost:.3f}, saw {r.saw_amplitude_mm:.1f} mm ({r.wall_s:.1f} s wall)",
-              file=sys.stderr, flush=True)
+def _report(r: TrialResult, bar: tqdm) -> TrialResult:
+    if not bar.disable:
+        bar.write(f"{r.controller} {r.class_name} #{r.trial}: {r.outcome} after {r.time_s:.2f} s "
+                  f"simulated, cost {r.mean_cost:.3f}, saw {r.saw_amplitude_mm:.1f} mm ({r.wall_s:.1f} s wall)",
+                  file=sys.stderr)
+    bar.update()
     return r
 
 

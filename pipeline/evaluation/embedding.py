@@ -14,12 +14,14 @@ a number, not only a figure.
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Dict, List, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from pipeline.config import EmbeddingConfig
 from pipeline.data.blocks import FEATURES
@@ -157,10 +159,17 @@ def embed_d1_d2(train, cfg: EmbeddingConfig, seed: int, plot_path: Path, others:
         keep = np.sort(np.random.default_rng(seed).choice(x2.shape[0], cfg.max_points, replace=False))
         x1, x2, owner = x1[keep], x2[keep], owner[keep]
     labels = train.trial_class[owner]
-    emb = {"d1": tsne_2d(x1, cfg.perplexity, cfg.n_iter, seed),
-           "d2": tsne_2d(x2, cfg.perplexity, cfg.n_iter, seed)}
-    scores = {k: silhouette(v, labels) for k, v in emb.items()}
-    plot_embeddings(emb, labels, scores, Path(plot_path))
+    # sklearn's TSNE has no progress callback: a bar over the phases (stderr)
+    with tqdm(total=3, desc="embedding", unit="phase", file=sys.stderr, leave=False) as bar:
+        emb = {}
+        for key, x in (("d1", x1), ("d2", x2)):
+            bar.set_postfix_str(f"t-SNE of {key.upper()}: {len(x)} points, {cfg.n_iter} iterations")
+            emb[key] = tsne_2d(x, cfg.perplexity, cfg.n_iter, seed)
+            bar.update()
+        bar.set_postfix_str("silhouette, plot")
+        scores = {k: silhouette(v, labels) for k, v in emb.items()}
+        plot_embeddings(emb, labels, scores, Path(plot_path))
+        bar.update()
     result = {
         "d1_silhouette": scores["d1"],
         "d2_silhouette": scores["d2"],

@@ -30,12 +30,14 @@ import io
 import json
 import math
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from pipeline.config import Params
 from pipeline.data.blocks import FEATURES
@@ -324,7 +326,8 @@ def evaluate_variant(
 
     per_seed_horizon: Dict[int, np.ndarray] = {}
     per_seed_test: Dict[int, Dict[str, Optional[float]]] = {}
-    for seed, predictor in predictors.items():
+    for seed, predictor in tqdm(predictors.items(), desc=f"evaluate {name}", unit="seed", file=sys.stderr,
+                                leave=False):
         per_seed_horizon[seed] = horizon_mse(predictor, val_npz, normalizer, history, ev.max_horizon, ev.batch_size)
         per_seed_test[seed] = test_mse(predictor, test_npz, normalizer, history, ev.test_horizon, ev.batch_size)
 

@@ -21,7 +21,6 @@ and the entry before any study is created.
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +28,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import optuna
 import yaml
+from omegaconf import Container, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from pipeline.config import Params, ParamsError, load_params, to_dict
 from pipeline.tune.export import format_value
@@ -114,17 +115,19 @@ def default_space_file(root: Path, kind: str) -> Path:
     return Path(root) / "conf" / "tune" / f"{kind}.yaml"
 
 
+_ABSENT = object()
+
+
 def lookup(tree: Any, key: str) -> Any:
-    """The value at a dotted key (integer parts index lists); KeyError if absent."""
-    node = tree
-    for part in key.split("."):
-        if isinstance(node, list) and part.isdigit() and int(part) < len(node):
-            node = node[int(part)]
-        elif isinstance(node, dict) and part in node:
-            node = node[part]
-        else:
-            raise KeyError(key)
-    return node
+    """The value at a dotted key (integer parts index lists, ``OmegaConf.select``) as plain
+    data; KeyError if absent."""
+    try:
+        node = OmegaConf.select(OmegaConf.create(tree), key, default=_ABSENT)
+    except OmegaConfBaseException:
+        node = _ABSENT
+    if node is _ABSENT:
+        raise KeyError(key)
+    return OmegaConf.to_container(node) if isinstance(node, Container) else node
 
 
 def to_overrides(values: Mapping[str, Any], base: Params) -> List[str]:
@@ -144,20 +147,10 @@ def to_overrides(values: Mapping[str, Any], base: Params) -> List[str]:
             plain.append(f"{key}={format_value(value)}")
             continue
         prefix = ".".join(parts[:idx])
-        lst = lists.setdefault(prefix, copy.deepcopy(list(lookup(tree, prefix))))
-        _set_in(lst, parts[idx:], value)
-    plain += [f"{prefix}={format_value(lst)}" for prefix, lst in lists.items()]
+        lst = lists.setdefault(prefix, OmegaConf.create(lookup(tree, prefix)))  # a copy
+        OmegaConf.update(lst, ".".join(parts[idx:]), value, merge=False)
+    plain += [f"{prefix}={format_value(OmegaConf.to_container(lst))}" for prefix, lst in lists.items()]
     return plain
-
-
-def _set_in(node: Any, parts: Sequence[str], value: Any) -> None:
-    for part in parts[:-1]:
-        node = node[int(part)] if isinstance(node, list) else node[part]
-    last = parts[-1]
-    if isinstance(node, list):
-        node[int(last)] = value
-    else:
-        node[last] = value
 
 
 def load_space(path: Path, kind: str, model: str, base: Params, root: Path,
