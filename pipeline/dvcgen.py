@@ -27,7 +27,7 @@ from typing import Any, Dict, List
 from ruamel.yaml import YAML
 from ruamel.yaml.comments import CommentedMap, CommentedSeq
 
-from pipeline.config import PROJECT_ROOT, Params, load_params
+from pipeline.config import PROJECT_ROOT, Params, ParamsError, load_params
 
 DVC_FILE = "dvc.yaml"
 EVALUATE_PLOTS = "plots/evaluate/"
@@ -136,7 +136,15 @@ def main(argv: List[str] | None = None) -> int:
     parser.add_argument("--root", default=".", help="the project directory (default: .)")
     args = parser.parse_args(argv)
     root = Path(args.root)
-    if args.check:
+    try:
+        return _run(root, args.check)
+    except (ParamsError, OSError) as exc:  # bad params or a missing dvc.yaml: one line, exit 2
+        print(f"pipeline.dvcgen: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(root: Path, check: bool) -> int:
+    if check:
         if is_current(root):
             return 0
         print(f"{root / DVC_FILE}: metrics/plots lists differ from params.yaml; run python -m pipeline.dvcgen",

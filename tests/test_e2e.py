@@ -49,7 +49,7 @@ def test_repro_writes_every_stage_output(project):
     assert json.loads((root / "metrics" / "embedding.json").read_text())
     for model in ("rnn", "lstm", "lstm_c", "lstm_lr_c"):
         assert list((root / "models" / model).glob("seed*/model.pt")), model
-        assert (root / "plots" / "train" / f"{model}.csv").exists()
+        assert (root / "plots" / "train" / model / "seed0" / "metrics.json").exists()  # DVCLive
         metrics = json.loads((root / "metrics" / "evaluate" / f"{model}.json").read_text())
         assert metrics
         mpc = json.loads((root / "metrics" / "mpc" / f"{model}.json").read_text())
