@@ -95,7 +95,13 @@ stages:
         - data/blocks
       params:
         - models.${key}
-        - train
+        - train.seeds            # every train key but train.workers (the results do not depend on it)
+        - train.horizon
+        - train.epochs_per_horizon
+        - train.final_epochs
+        - train.batch_size
+        - train.num_threads
+        - train.max_train_samples
         - preprocess.history_blocks
         - preprocess.block_size
       outs:

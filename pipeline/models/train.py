@@ -136,7 +136,7 @@ def write_curve(path: Path | str, rows: Sequence[Dict[str, float]], extra: Optio
 
 def run_key(params: Params, name: str, blocks_dir: Path, seed: int) -> str:
     """Hash of everything a training run depends on (resume only from a matching run)."""
-    train = {k: v for k, v in to_dict(params.train).items() if k != "seeds"}
+    train = {k: v for k, v in to_dict(params.train).items() if k not in ("seeds", "workers")}
     blob = json.dumps({
         "model": to_dict(params.models[name]), "train": train, "seed": seed,
         "history_blocks": params.preprocess.history_blocks,
