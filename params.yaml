@@ -34,8 +34,6 @@ sim:
 collect:
   seed: 0
   test_ka: [0.002, 0.003, 0.005]   # test split: test_repetitions x these Ka values per class
-  train_trials: 34
-  val_trials: 15
   workers: 2                 # processes running a class's trials (pipeline/parallel.py); outputs do not depend on it
   gain_mix: {object: 0.4, class: 0.4, general: 0.2}
   # exploration trials (f_r on Y/Z held per block inside mpc.sampling, X held by mpc.kp_x: the MPC's
@@ -48,7 +46,7 @@ collect:
     saw_amplitude: 0.015
     saw_frequency: 0.5
 
-classes:
+classes:                     # each class's trials.train / trials.val add up to the splits (paper: 34 / 15)
   banana:
     split: seen
     shape: cylinder
@@ -151,12 +149,12 @@ classes:
     trials: {train: 0, val: 0, test_repetitions: 2}
 
 preprocess:
-  source: sim                # sim | recordings (imported with python -m pipeline.recordings import)
+  source: trials             # preprocess reads data/<source>: trials (simulated by collect) | recordings
+                             # (python -m pipeline.recordings import SRC data/recordings); the stage's DVC dependency follows
   block_size: 10             # M: 10 steps = 50 ms
   history_blocks: 5          # blocks of context before the first prediction
   max_horizon: 15            # future blocks kept per sample (0.75 s)
   recordings:
-    dir: data/recordings
     roles: {carrot: seen, potato: unseen}
     val_fraction: 0.3
   embedding:                 # the paper's Fig. 2: t-SNE of D1 = {p, f_s} vs D2 = {p, f_s, f_r}
@@ -201,12 +199,13 @@ models:                      # one train/evaluate/mpc stage per variant; the pap
     weight_decay: 3.0e-4
 
 train:
-  seeds: [0, 1]              # every variant trained and evaluated per seed: tables show mean ± std (default run ~15 min); the MPC uses the first
+  seeds: [0, 1, 2]           # every variant trained and evaluated per seed: tables show mean ± std; the MPC uses the first
   horizon: 5                 # H in blocks
   epochs_per_horizon: 10
   final_epochs: 20
   batch_size: 64             # ~2 s per paper-size epoch; larger batches learn less at lr 1e-4 (docs/models.md)
-  num_threads: 1
+  num_threads: 1             # torch threads per training process
+  workers: 2                 # processes training a variant's seeds at once (results do not depend on it)
   max_train_samples: 0
   pairing: paper             # v_b of block b: paper = its own f_r (the paper's); next = f_r of the predicted block (leaks tracking feedback)
   early_stopping: true       # keep the weights of the best val_loss_h epoch at the final horizon

@@ -3,8 +3,6 @@
 sim:
   collect_timeout_s: 6.0
 collect:
-  train_trials: 6
-  val_trials: 3
   test_ka: [0.003]
   exploration: {train: 1.0, val: 1.0, test: 1.0}
 classes:

@@ -128,12 +128,12 @@ class SimConfig:
     knife_height: float = _f(0.04, gt=0)
     knife_mass: float = _f(0.15, gt=0)
     start_clearance: float = _f(0.02, ge=0)  # knife edge starts this far above the object
-    collect_timeout_s: float = _f(40.0, gt=0)
+    collect_timeout_s: float = _f(60.0, gt=0)
     torque_stop_s: float = _f(0.5, ge=0)  # protective stop after this long at a torque limit
-    torque_limit_scale: float = _f(1.0, gt=0)  # scales the Panda's published torque limits
+    torque_limit_scale: float = _f(0.085, gt=0)  # scales the Panda's published torque limits
     torque_limit_ratio: float = _f(0.99, gt=0, le=1)  # |tau|/limit counted as "at the limit"
     # scene: the knife starts above the object's centre at (knife_x, knife_y)
-    knife_x: float = _f(0.5, gt=0)
+    knife_x: float = _f(0.4, gt=0)
     knife_y: float = _f(0.0)
     board_thickness: float = _f(0.02, gt=0)
     # force law (pipeline/sim/force_law.py, docs/materials.md)
@@ -155,14 +155,11 @@ class SimConfig:
 class CollectConfig:
     seed: int = _f(0, ge=0)
     test_ka: List[float] = _f(factory=lambda: [0.002, 0.003, 0.005], gt=0)
-    general_gains: GainSet = field(default_factory=GainSet)
+    general_gains: GainSet = field(default_factory=lambda: GainSet(ka=[0.003, 0.003, 0.003]))
     # fraction of train/val trials that use object-tuned, class and general gains
     gain_mix: Dict[str, float] = _f(
         factory=lambda: {"object": 0.4, "class": 0.4, "general": 0.2}
     )
-    # expected totals (DESIGN §5); the per-class counts must add up to these
-    train_trials: int = _f(34, ge=0)
-    val_trials: int = _f(15, ge=0)
     # exploration trials (f_r held per block in the MPC's box) per split, as a fraction of the
     # split's tracking trials of each class (round half up; 0 = none), pipeline/data/exploration.py
     exploration: Dict[str, float] = _f(factory=lambda: {"train": 2.0, "val": 2.0, "test": 1.0}, ge=0)
@@ -174,8 +171,7 @@ class CollectConfig:
 class RecordingsConfig:
     """Real recordings imported by ``python -m pipeline.recordings import``."""
 
-    dir: str = "data/recordings"
-    roles: Dict[str, str] = _f(factory=dict)  # object name -> seen | unseen
+    roles: Dict[str, str] = _f(factory=lambda: {"carrot": "seen", "potato": "unseen"})  # object name -> seen | unseen
     val_fraction: float = _f(0.3, ge=0, lt=1)  # of the seen trials, to validation
 
 
@@ -194,7 +190,7 @@ class EmbeddingConfig:
 
 @dataclass
 class PreprocessConfig:
-    source: str = _f("sim", choices=("sim", "recordings"))
+    source: str = _f("trials", choices=("trials", "recordings"))  # preprocess reads data/<source>
     block_size: int = _f(10, ge=1)  # M, steps per block
     history_blocks: int = _f(5, ge=1)  # blocks of history fed to the model before predicting
     max_horizon: int = _f(15, ge=1)  # future blocks kept per sample (evaluation needs 15)
@@ -226,12 +222,13 @@ class ModelConfig:
 # --------------------------------------------------------------------------- train
 @dataclass
 class TrainConfig:
-    seeds: List[int] = _f(factory=lambda: [0], ge=0)
+    seeds: List[int] = _f(factory=lambda: [0, 1, 2], ge=0)
     horizon: int = _f(5, ge=1)  # H, blocks predicted in the loss
     epochs_per_horizon: int = _f(10, ge=1)
     final_epochs: int = _f(20, ge=1)
     batch_size: int = _f(64, ge=1)
     num_threads: int = _f(1, ge=1)
+    workers: int = _f(2, ge=1)  # processes training seeds at once (results do not depend on it)
     max_train_samples: int = _f(0, ge=0)  # 0 = all; profiles shrink it
     # which f_r goes with block k to predict block k+1 (pipeline/models/base.py): paper = f_r_k
     # (the paper's v_b); next = f_r_{k+1} (leaks the tracking controller's feedback)
@@ -411,15 +408,11 @@ def _check_rules(p: Params) -> None:
     if not p.mpc.push.forces:
         raise ParamsError("mpc.push.forces: needs at least one force")
     seen = [n for n, c in p.classes.items() if c.split == "seen"]
-    if p.preprocess.source == "sim":
+    if p.preprocess.source == "trials":
         if not seen:
             raise ParamsError("classes: no class has split 'seen'; nothing to train on")
-        for key, total in (("train", p.collect.train_trials), ("val", p.collect.val_trials)):
-            got = sum(getattr(c.trials, key) for c in p.classes.values())
-            if got != total:
-                raise ParamsError(
-                    f"collect.{key}_trials: is {total} but classes.*.trials.{key} add up to {got}"
-                )
+        if split_totals(p)["train"] == 0:
+            raise ParamsError("classes.*.trials.train: add up to 0; nothing to train on")
     mix = p.collect.gain_mix
     if set(mix) != {"object", "class", "general"}:
         raise ParamsError("collect.gain_mix: needs exactly the keys object, class, general")
@@ -533,10 +526,16 @@ def params_from_layers(layers: Sequence[Any]) -> Params:
     return params
 
 
+def split_totals(params: "Params") -> Dict[str, int]:
+    """Simulated trials per split, summed over the classes' own ``trials`` (the one place
+    they are counted: adding a class is one block under ``classes:``)."""
+    return {key: sum(getattr(c.trials, key) for c in params.classes.values()) for key in ("train", "val")}
+
+
 def to_dict(obj: Any) -> Any:
     """A plain-dict copy of a params (sub)tree, for metadata and JSON."""
-    if dataclasses.is_dataclass(obj):
-        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
     if isinstance(obj, dict):
         return {k: to_dict(v) for k, v in obj.items()}
     if isinstance(obj, list):

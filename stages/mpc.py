@@ -8,7 +8,8 @@
 
 A model variant runs once per seed of train.seeds (models/NAME/seed<s>): mean ± std over seeds.
 
-Writes metrics/mpc/<name>.json and plots/mpc/<name>/ (trajectories.csv, trials.json).
+Writes metrics/mpc/<name>.json and plots/mpc/<name>/ (trajectories.csv, trials.json, and <class>.gif
+of the first trial of every class of report.sawing_classes).
 """
 
 import argparse

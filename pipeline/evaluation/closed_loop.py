@@ -47,6 +47,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from pipeline.atomic import atomic_write_json, atomic_write_text
 from pipeline.config import Params
@@ -54,12 +55,12 @@ from pipeline.control.cost import cutting_cost
 from pipeline.control.damping import damping_command, reference_force
 from pipeline.data.collect import stable_seed
 from pipeline.evaluation import sawing
+from pipeline.evaluation.animation import write_trial_gifs
 
 CONTROLLERS = ("mpc", "tracking", "oracle", "damping_law", "push")
 MODEL_CONTROLLERS = ("mpc", "damping_law")  # planners scored by a predictor: need data/blocks/stats.json
 METRIC_KEYS = ("success_rate", "mean_cost", "time_to_cut_s", "saw_amplitude_mm", "saw_reversals",
                "lateral_travel_per_mm", "trials")
-TRAJECTORY_CLASSES = ("cake", "eggplant")  # the report's sawing figure (soft vs stiff)
 TRAJECTORY_COLUMNS = ("class", "trial", "t", "p_y", "p_z", "f_r_y", "f_r_z")
 DEFAULT_STATS = Path("data/blocks/stats.json")
 
@@ -384,34 +385,39 @@ def run_closed_loop(
     ``data/blocks/stats.json``) are needed by ``mpc``.  ``workers`` processes (default
     ``mpc.workers``; spawn, each with its own pybullet DIRECT client and one torch thread)
     run independent trials; the results, in :func:`plan_trials` order, do not depend on it.
-    ``progress`` prints one line per finished trial to stderr; ``push_force`` (N) is the
-    constant f_r.z of the ``push`` controller.
+    ``progress`` shows a tqdm bar over the trials on stderr (and one line per finished trial);
+    ``push_force`` (N) is the constant f_r.z of the ``push`` controller.
     """
     specs = plan_trials(params, classes, trials_per_class)
+    bar = tqdm(total=len(specs), desc=f"closed loop {controller}", unit="trial", file=sys.stderr,
+               disable=not progress)
     n_workers = max(1, min(params.mpc.workers if workers is None else int(workers), len(specs)))
     if n_workers == 1:
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # the same arithmetic as in a worker
         runner = TrialRunner(params, controller, model_dir, stats_path, push_force)
         try:
-            return [_report(runner.run(s), i, len(specs), progress) for i, s in enumerate(specs)]
+            return [_report(runner.run(s), bar) for s in specs]
         finally:
+            bar.close()
             runner.close()
             torch.set_num_threads(threads)
     TrialRunner(params, controller, model_dir, stats_path, push_force)  # fail on bad input before spawning
     ctx = mp.get_context("spawn")
     with ctx.Pool(n_workers, initializer=_init_worker,
                   initargs=(params, controller, model_dir, stats_path, push_force)) as pool:
-        return [_report(r, i, len(specs), progress)
-                for i, r in enumerate(pool.imap(_run_in_worker, specs, chunksize=1))]
+        try:
+            return [_report(r, bar) for r in pool.imap(_run_in_worker, specs, chunksize=1)]
+        finally:
+            bar.close()
 
 
-def _report(r: TrialResult, i: int, n: int, progress: bool) -> TrialResult:
-    if progress:
-        print(f"[{i + 1}/{n}] {r.controller} {r.class_name} #{r.trial}: {r.outcome} after {r.time_s:.2f} s "
-              f"simulated, cost {r.mean_cost:.3f}, saw {r.saw_amplitude_mm:.1f} mm, {r.saw_reversals} reversals "
-              f"({r.wall_s:.1f} s wall)",
-              file=sys.stderr, flush=True)
+def _report(r: TrialResult, bar: tqdm) -> TrialResult:
+    if not bar.disable:
+        bar.write(f"{r.controller} {r.class_name} #{r.trial}: {r.outcome} after {r.time_s:.2f} s "
+                  f"simulated, cost {r.mean_cost:.3f}, saw {r.saw_amplitude_mm:.1f} mm, {r.saw_reversals} reversals "
+                  f"({r.wall_s:.1f} s wall)", file=sys.stderr)
+    bar.update()
     return r
 
 
@@ -443,8 +449,7 @@ def summarize(results: Sequence[TrialResult]) -> dict:
     return {"overall": _group(list(results)), "classes": {c: _group(rs) for c, rs in classes.items()}}
 
 
-def write_trajectories(results: Sequence[TrialResult], path: Path,
-                       classes: Sequence[str] = TRAJECTORY_CLASSES) -> Path:
+def write_trajectories(results: Sequence[TrialResult], path: Path, classes: Sequence[str]) -> Path:
     """CSV ``class, trial, t, p_y, p_z, f_r_y, f_r_z`` of the trials of ``classes``."""
     fh = io.StringIO(newline="")
     w = csv.writer(fh)
@@ -558,7 +563,8 @@ def run_mpc_stage(params: Params, name: str, controller: str = "mpc", root: Path
     atomic_write_json(out, metrics)
     plots = root / "plots" / "mpc" / name
     first = next(iter(runs.values()))
-    write_trajectories(first, plots / "trajectories.csv")
+    write_trajectories(first, plots / "trajectories.csv", params.report.sawing_classes)
+    write_trial_gifs(first, params, plots)  # plots/mpc/<name>/<class>.gif
     rows = [dict(row, model_seed=s) for s, results in runs.items() for row in trial_table(results)]
     atomic_write_text(plots / "trials.json", json.dumps(rows, indent=1) + "\n")
     all_results = [r for results in runs.values() for r in results]

@@ -40,11 +40,13 @@ import functools
 import io
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from pipeline.atomic import atomic_write_text
 from pipeline.config import Params
@@ -458,7 +460,8 @@ def evaluate_variant(
     per_seed_curves: Dict[int, Dict[str, Optional[np.ndarray]]] = {}
     per_seed_tables: Dict[int, Dict[str, dict]] = {}
     per_seed_ranking: Dict[int, Dict[str, Any]] = {}
-    for seed, predictor in predictors.items():
+    for seed, predictor in tqdm(predictors.items(), desc=f"evaluate {name}", unit="seed", file=sys.stderr,
+                                leave=False):
         per_seed_horizon[seed] = horizon_mse(predictor, val_npz, normalizer, history, ev.max_horizon, ev.batch_size)
         per_seed_curves[seed] = {r: _regime_curve(predictor, val_npz, normalizer, history, ev.max_horizon,
                                                   ev.batch_size, r) for r in REGIMES}

@@ -182,7 +182,7 @@ def build_states(params: Params, trials_dir: Path | str, progress: bool = False)
     trials_dir = Path(trials_dir)
     M, L = params.preprocess.block_size, params.preprocess.history_blocks
     empty = RankingStates.empty(L, M, params.mpc.n_candidates, params.mpc.horizon)
-    if params.preprocess.source != "sim":
+    if params.preprocess.source != "trials":
         log.warning("ranking: preprocess.source is %s; the ranking needs simulated exploration trials: no state",
                     params.preprocess.source)
         return empty

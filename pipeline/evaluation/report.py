@@ -16,7 +16,8 @@ never filled in):
 
 Outputs: ``reports/report.md``, ``reports/mse_vs_horizon.png`` (+ ``mse_vs_horizon_<regime>.png``
 when the curves have per-regime columns), ``reports/embedding.png``,
-``reports/sawing_<class>.png`` for each of ``report.sawing_classes``.  The report holds no
+``reports/sawing_<class>.png`` and ``reports/<model>_<class>.gif`` (from ``plots/mpc/<model>/<class>.gif``)
+for each of ``report.sawing_classes``.  The report holds no
 time stamp: the same inputs give byte-identical files.
 """
 
@@ -26,10 +27,10 @@ import csv
 import json
 import re
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Optional, Sequence
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -178,6 +179,7 @@ class RunFiles:
     damping_baseline: Optional[Variant] = None
     mpc_extra: List[Variant] = None  # type: ignore[assignment]  # damping-law MPC, oracle
     push: Optional[dict] = None  # metrics/mpc/push.json
+    gifs: Dict[Tuple[str, str], Path] = field(default_factory=dict)  # (model, class) -> plots/mpc/<model>/<class>.gif
 
 
 def _test_horizon(variants: Sequence[Variant]) -> Optional[int]:
@@ -234,6 +236,8 @@ def load_run(params: Params, root: Path | str) -> RunFiles:
         blocks_meta=read_json(root / "data" / "blocks" / "meta.json"),
         mpc_extra=mpc_extra,
         push=push,
+        gifs={(v.name, c): root / "plots" / "mpc" / v.name / f"{c}.gif" for v in variants + [mpc_baseline]
+              for c in params.report.sawing_classes if (root / "plots" / "mpc" / v.name / f"{c}.gif").exists()},
     )
     run.damping_baseline = variant(*DAMPING_BASELINE, baseline=True)
     run.test_horizon = _test_horizon(variants + [eval_baseline, run.damping_baseline])
@@ -652,6 +656,22 @@ def first_trial(traj: Dict[str, List[str]], class_name: str) -> Optional[figures
     return figures.Trajectory("", t[order], col("p_y"), col("p_z"))
 
 
+def _gif_lines(run: RunFiles, cls: str, out_dir: Path) -> List[str]:
+    """The closed-loop GIFs of ``cls`` (first trial; knife, cross-section, force), one per model."""
+    shown = []
+    for v in run.variants + [run.mpc_baseline]:
+        gif = run.gifs.get((v.name, cls))
+        if gif is not None:
+            shutil.copyfile(gif, out_dir / f"{v.name}_{cls}.gif")
+            shown.append(f"![{v.label}: {cls}]({v.name}_{cls}.gif)")
+    if not shown:
+        return []
+    return [f"{cls}, first trial as an animation (blade plane: knife, object cross-section with the cut part "
+            "shaded light, reference force f_r): " + ", ".join(v.label for v in run.variants + [run.mpc_baseline]
+                                                           if (v.name, cls) in run.gifs) + ".", "",
+            " ".join(shown), ""]
+
+
 def _sawing_section(params: Params, run: RunFiles, out_dir: Path) -> List[str]:
     lines = ["## Sawing trajectories (Fig. 4)", ""]
     rows_v = _mpc_rows(run)
@@ -671,6 +691,7 @@ def _sawing_section(params: Params, run: RunFiles, out_dir: Path) -> List[str]:
         figures.sawing_trajectories(cls, trajs, out_dir / name)
         lines += [f"{cls} (first trial of each model): p_y relative to the sawing centre, p_z above the board.",
                   "", f"![sawing {cls}]({name})", ""]
+        lines += _gif_lines(run, cls, out_dir)
         if missing:
             lines += [f"{NOT_RUN}: {', '.join(missing)}", ""]
     return lines

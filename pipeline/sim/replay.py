@@ -154,5 +154,6 @@ def plot_replay(r: Replay, path: str) -> None:
     ax2.set_ylabel("f_z (N)")
     ax2.set_xlabel("t (s)")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    from pipeline.evaluation.figures import save_png  # the one PNG writer (no version metadata)
+
+    save_png(fig, path, dpi=100)
