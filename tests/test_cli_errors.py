@@ -47,7 +47,7 @@ def _cases(good: Path, bad: Path) -> Dict[str, Tuple[List[str], Path, str]]:
         "params-bench": (_module("pipeline.bench", "sim", "--set", "sim.substeps=0"), good, BAD_KEY),
         # a missing input file: the line names it
         "missing-preprocess": (_stage("preprocess"), good,
-                               "error: data/trials: trials directory not found (source: sim)"),
+                               "error: data/trials: trials directory not found (source: trials)"),
         "missing-train": (_stage("train", "rnn"), good,
                           "error: data/blocks/train.npz: missing (run the preprocess stage)"),
         "missing-evaluate": (_stage("evaluate", "rnn"), good,

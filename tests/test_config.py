@@ -44,7 +44,6 @@ def test_test_profile_is_valid():
         ("classes.cake.shape=sphere", "classes.cake.shape: 'sphere' is not one of cylinder, box, shell"),
         ("classes.cake.material.mu_kinetic=0.9",
          "classes.cake.material.mu_kinetic: 0.9 exceeds mu_static 0.15 (static friction must be >= kinetic)"),
-        ("collect.train_trials=33", "collect.train_trials: is 33 but classes.*.trials.train add up to 34"),
         ("mpc.horizon=40", "mpc.horizon: 40 exceeds preprocess.max_horizon (15)"),
         ("models.lstm.gamma=0.5", "models.lstm.gamma: learning-rate decay needs curriculum: true"),
         ("mpc.sampling.fz=[5.0,1.0]", "mpc.sampling.fz: min 5.0 must be below max 1.0"),

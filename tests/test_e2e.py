@@ -8,9 +8,9 @@ import yaml
 from project_copy import dvc, import_everything, make_copy, ran_stages
 
 from pipeline.config import load_params
-from pipeline.evaluation.report import fmt, fmt_mean_std
+from pipeline.evaluation.report import MPC_METRICS, fmt, fmt_mean_std
 
-MODELS = ("rnn", "lstm", "lstm_c", "lstm_lr_c")
+MODELS = ("rnn", "lstm", "lstm_c", "lstm_lr_c", "lstm_dl")
 # what editors and tools leave in source folders (each is in .dvcignore)
 JUNK = {"pipeline/sim/.env.py.swp": "x", "pipeline/data/collect.py~": "x", "pipeline/models/.DS_Store": "x",
         "pipeline/control/.pytest_cache/v/cache/lastfailed": "{}", "pipeline/data/.mypy_cache/3.11/x.json": "{}",
@@ -57,7 +57,7 @@ def test_report_holds_this_runs_numbers(project):
         assert all(c != "n/a" for c in cells), (model, cells)
         assert f"| {label} | {' | '.join(cells)} |" in report, (model, cells)
         o = json.loads((root / "metrics" / "mpc" / f"{model}.json").read_text())["overall"]
-        row = [fmt(o[k]) for k in ("trials", "success_rate", "mean_cost", "time_to_cut_s", "saw_amplitude_mm")]
+        row = [fmt(o["trials"])] + [fmt_mean_std(o.get(k), o.get(f"{k}_std")) for k, _ in MPC_METRICS]
         assert f"| {label} | {' | '.join(row)} |" in report, (model, row)
     assert "| not run" not in report and ": not run" not in report  # every input of the report exists
 

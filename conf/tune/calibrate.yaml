@@ -1,5 +1,5 @@
 # Search space of `python -m pipeline.tune calibrate --object CLASS` (docs/materials.md).
-# Objective: replay every imported recording of the class (preprocess.recordings.dir/CLASS/)
+# Objective: replay every imported recording of the class (data/recordings/CLASS/)
 # with the trial's material constants; the mean over recordings of
 # rmse_f_z / real peak f_z + rmse_p_z / real Z travel (force and descent over time).
 # Bounds: the published ranges of firm plant tissue (toughness 50-500 J/m^2, E 1-10 MPa).

@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "calibrate: a class's material constants vs the replay error of its recordings")
     p.add_argument("--model", help="the model variant (a key of params.yaml models; train and mpc)")
     p.add_argument("--object", help="the class whose material is calibrated (calibrate; its recordings are "
-                   "preprocess.recordings.dir/<object>/*.npz)")
+                   "data/recordings/<object>/*.npz)")
     p.add_argument("--n-trials", type=int, default=None,
                    help="finished trials the study should hold in total, over all workers and runs "
                         "(default: n_trials of the space file)")

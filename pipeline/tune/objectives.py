@@ -13,7 +13,7 @@ space's budget + the trial's values, as ``dotted.key=value`` overrides through
   trials of the time to cut, a failed trial counting ``mpc.timeout_s x failure_penalty``.
   The MPC's own cost is never the objective (it is what is being tuned).
 * ``calibrate``: :func:`pipeline.sim.replay.run_replay` of every recording of the class
-  (``preprocess.recordings.dir/<object>/*.npz``, imported with ``python -m pipeline.recordings
+  (``data/recordings/<object>/*.npz``, imported with ``python -m pipeline.recordings
   import``) with the trial's material constants; the value is the mean over recordings of
   the replay error over time, ``rmse_f_z / peak real f_z + rmse_p_z / real Z travel``.
 """
@@ -134,9 +134,9 @@ def make_mpc_objective(space: Space, root: Path, base: Params, base_overrides: S
 
 
 def recordings_for(root: Path, obj: str, params: Params) -> List[Path]:
-    """The imported recordings of class ``obj`` (``preprocess.recordings.dir/<obj>/*.npz``), checked."""
-    folder = Path(params.preprocess.recordings.dir)
-    folder = folder if folder.is_absolute() else Path(root) / folder
+    """The imported recordings of class ``obj`` (``data/recordings/<obj>/*.npz``, the folder that
+    ``preprocess.source: recordings`` reads), checked."""
+    folder = Path(root) / "data" / "recordings"
     files = sorted((folder / obj).glob("*.npz"))
     if not files:
         raise PrerequisiteError(f"{folder / obj}: no recordings of '{obj}'; import them with "
