@@ -8,6 +8,7 @@ import yaml
 from project_copy import dvc, import_everything, make_copy, ran_stages
 
 from pipeline.config import load_params
+from pipeline.evaluation import report as rp
 from pipeline.evaluation.report import MPC_METRICS, fmt, fmt_mean_std
 
 MODELS = ("rnn", "lstm", "lstm_c", "lstm_lr_c", "lstm_dl")
@@ -59,7 +60,10 @@ def test_report_holds_this_runs_numbers(project):
         o = json.loads((root / "metrics" / "mpc" / f"{model}.json").read_text())["overall"]
         row = [fmt(o["trials"])] + [fmt_mean_std(o.get(k), o.get(f"{k}_std")) for k, _ in MPC_METRICS]
         assert f"| {label} | {' | '.join(row)} |" in report, (model, row)
-    assert "| not run" not in report and ": not run" not in report  # every input of the report exists
+    # every input of the report exists, but the oracle's: it is off by default (mpc.oracle, slow)
+    missing = [line for line in report.splitlines() if "not run" in line]
+    oracle = rp.MPC_EXTRA[1][1]
+    assert missing and all(line.startswith(f"| {oracle} |") for line in missing), missing
 
 
 def test_cache_survives_bytecode_editor_and_tool_files(project):

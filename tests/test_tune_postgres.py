@@ -48,7 +48,11 @@ def _free_port() -> int:
 
 def _as_user(cmd: List[str], user: str | None) -> List[str]:
     # postgres refuses to run as root: run the server tools as an unprivileged user
-    return cmd if user is None else ["runuser", "-u", user, "--", *cmd]
+    if user is None:
+        return cmd
+    # runuser lives in /usr/sbin or /sbin, which a minimal PATH may lack
+    runuser = shutil.which("runuser") or shutil.which("runuser", path="/usr/sbin:/sbin") or "runuser"
+    return [runuser, "-u", user, "--", *cmd]
 
 
 @pytest.fixture(scope="module")
