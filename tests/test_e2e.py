@@ -61,9 +61,9 @@ def test_report_holds_this_runs_numbers(project):
         row = [fmt(o["trials"])] + [fmt_mean_std(o.get(k), o.get(f"{k}_std")) for k, _ in MPC_METRICS]
         assert f"| {label} | {' | '.join(row)} |" in report, (model, row)
     # every input of the report exists, but the oracle's: it is off by default (mpc.oracle, slow)
-    missing = [line for line in report.splitlines() if "not run" in line]
     oracle = rp.MPC_EXTRA[1][1]
-    assert missing and all(line.startswith(f"| {oracle} |") for line in missing), missing
+    missing = [line for line in report.splitlines() if rp.NOT_RUN in line and not line.startswith("Every number")]
+    assert missing and all(oracle in line for line in missing), [m for m in missing if oracle not in m]
 
 
 def test_cache_survives_bytecode_editor_and_tool_files(project):
