@@ -10,15 +10,14 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 from typing import Dict, List, Sequence
 
-from pipeline.config import PROJECT_ROOT, write_profiled_params
+from pipeline.bench.repro import copy_project
+from pipeline.config import PROJECT_ROOT
 
-COPY = ["pipeline", "stages", "conf", "dvc.yaml", "pyproject.toml", ".dvc/config", ".dvcignore", ".gitignore"]
 OUTPUTS = ("data", "models", "metrics", "plots", "reports")
 # every module of the package, imported the way any CLI call or test run imports it
 IMPORT_ALL = ("import importlib, pkgutil, pipeline\n"
@@ -36,20 +35,7 @@ def user_env(root: Path) -> Dict[str, str]:
 
 def make_copy(root: Path) -> Path:
     """Copy the project into ``root`` (a new directory) with the test profile; ``git init``."""
-    root.mkdir(parents=True, exist_ok=True)
-    for item in COPY:
-        src = PROJECT_ROOT / item
-        if not src.exists():
-            continue
-        dst = root / item
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        if src.is_dir():
-            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
-        else:
-            shutil.copy2(src, dst)
-    write_profiled_params(PROJECT_ROOT, ["test"], root / "params.yaml")
-    run(["git", "init", "-q"], root)
-    return root
+    return copy_project(root, ["test"])
 
 
 def run(cmd: Sequence[str], root: Path, check: bool = True) -> subprocess.CompletedProcess:

@@ -5,6 +5,8 @@ import itertools
 
 import pytest
 
+from pipeline.config import PROJECT_ROOT, load_params
+
 from pipeline.bench import repro
 
 
@@ -33,7 +35,8 @@ def test_repro_bench_on_the_test_profile(tmp_path):
     args = argparse.Namespace(profile=["test"], keep=str(tmp_path / "copy"), log=str(tmp_path / "dvc.log"))
     r = repro.run(args)
     assert r["order"][0].startswith("collect@") and "report" in r["order"]
-    assert len([s for s in r["order"] if s.startswith("collect@")]) == 9
+    n_classes = len(load_params(PROJECT_ROOT, profiles=["test"]).classes)
+    assert len([s for s in r["order"] if s.startswith("collect@")]) == n_classes
     assert abs(sum(r["stages"].values()) - r["total_s"]) < 1.0
     assert all(s > 0 for s in r["stages"].values())
     assert "report" in repro.describe(r)

@@ -10,10 +10,10 @@ import sys
 
 import pytest
 
+from pipeline.bench.repro import copy_project
 from pipeline.config import PROJECT_ROOT, write_profiled_params
 from pipeline.dvcgen import is_current
 
-COPY = ["pipeline", "stages", "conf", "dvc.yaml", "pyproject.toml", ".dvc/config", ".dvcignore", ".gitignore"]
 TARGET = "evaluate@lstm_lr_c"
 
 
@@ -47,21 +47,9 @@ def test_preprocess_depends_on_the_source_of_params(tmp_path, monkeypatch, sourc
 
 @pytest.fixture(scope="module")
 def project(tmp_path_factory):
-    root = tmp_path_factory.mktemp("exp")
-    for item in COPY:
-        src = PROJECT_ROOT / item
-        if not src.exists():
-            continue
-        dst = root / item
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        if src.is_dir():
-            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
-        else:
-            shutil.copy2(src, dst)
-    write_profiled_params(PROJECT_ROOT, ["test"], root / "params.yaml")
+    root = copy_project(tmp_path_factory.mktemp("exp"), ["test"])
     env = dict(os.environ, PYTHONPATH=str(root), DVC_NO_ANALYTICS="1", GIT_AUTHOR_NAME="t",
                GIT_AUTHOR_EMAIL="t@t", GIT_COMMITTER_NAME="t", GIT_COMMITTER_EMAIL="t@t")
-    _run(["git", "init", "-q"], root, env)
     _run([sys.executable, "-m", "pipeline.dvcgen"], root, env)  # the profile's seeds
     _run([sys.executable, "-m", "dvc", "repro", TARGET], root, env)
     _run(["git", "add", "-A"], root, env)

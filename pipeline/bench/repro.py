@@ -50,7 +50,7 @@ def copy_project(dest: Path, profiles: Sequence[str], root: Path = PROJECT_ROOT)
         dst = dest / item
         dst.parent.mkdir(parents=True, exist_ok=True)
         if src.is_dir():
-            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
+            shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
         else:
             shutil.copy2(src, dst)
     write_profiled_params(root, list(profiles), dest / "params.yaml")
