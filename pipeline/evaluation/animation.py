@@ -14,6 +14,7 @@ of every class of ``report.sawing_classes`` (:func:`write_trial_gifs`).
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import List, Sequence
 
@@ -25,6 +26,7 @@ import numpy as np  # noqa: E402
 from matplotlib import patches  # noqa: E402
 from PIL import Image  # noqa: E402
 
+from pipeline.atomic import atomic_write_bytes  # noqa: E402
 from pipeline.config import Params  # noqa: E402
 
 FRAMES = 40  # frames per GIF, evenly spaced over the trial
@@ -107,12 +109,9 @@ def trial_gif(result, shape: str, knife_length: float, knife_height: float, path
         images.append(Image.fromarray(rgb).convert("P", palette=Image.Palette.ADAPTIVE, colors=64))
     plt.close(fig)
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / FPS), loop=0)
-    tmp.replace(path)
-    return path
+    buf = io.BytesIO()
+    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / FPS), loop=0)
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def write_trial_gifs(results: Sequence, params: Params, out_dir: Path | str) -> List[Path]:

@@ -33,8 +33,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 from types import SimpleNamespace
@@ -43,6 +41,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
+from pipeline.atomic import atomic_write_npz
 from pipeline.config import Params
 from pipeline.control.cost import absolute_positions, cutting_cost
 from pipeline.control.mpc import ModelScorer, MpcController
@@ -89,16 +88,7 @@ class RankingStates:
         return cls(z(L, M, 9), z(3), z(), z(), z(), z(), z(K, H, 2), z(K), s, s, s, np.zeros(0, dtype=np.int64))
 
     def save(self, path: Path | str) -> None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.npz")
-        os.close(fd)
-        try:
-            np.savez(tmp, **{f.name: getattr(self, f.name) for f in fields(self)})
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        atomic_write_npz(path, {f.name: getattr(self, f.name) for f in fields(self)})
 
     @classmethod
     def load(cls, path: Path | str) -> "RankingStates":
