@@ -30,7 +30,8 @@ import torch
 from pipeline.config import PROJECT_ROOT, load_params
 from pipeline.data.datasets import BlockWindows, window_loader
 from pipeline.models.curriculum import Curriculum, Phase
-from pipeline.models.module import DynamicsModule, multistep_loss
+from pipeline.models.ensemble import SeedEnsemble
+from pipeline.models.module import DynamicsModule, member_losses, multistep_loss
 from pipeline.models.registry import build_model
 from pipeline.models.train import VAL_BATCH, make_trainer, quiet_lightning, train_seeds
 
@@ -79,13 +80,14 @@ def _plain_loop(model, opt, train_loader, val_loader) -> Callable[[int], float]:
         model.train()
         for history, future, _ in train_loader:
             opt.zero_grad(set_to_none=True)
-            loss = multistep_loss(model, history, future)
+            loss = member_losses(model, history.unsqueeze(0), future.unsqueeze(0)).sum()
             loss.backward()
             opt.step()
         model.eval()
         with torch.no_grad():
+            member = model.members()[0]
             for history, future, _ in val_loader:
-                multistep_loss(model, history, future)
+                multistep_loss(member, history, future)
         return time.perf_counter() - t
 
     return epoch
@@ -106,13 +108,13 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         epochs = args.epochs + 1  # the first pair warms up and is not counted
 
         torch.manual_seed(0)
-        plain_model = build_model(args.arch, M)
+        plain_model = SeedEnsemble([build_model(args.arch, M)])
         opt = torch.optim.Adam(plain_model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
         timer = _InterleavedTimer(_plain_loop(plain_model, opt, window_loader(train_set, batch, shuffle_seed=0),
                                               window_loader(val_set, VAL_BATCH)))
         with quiet_lightning():
             pl.seed_everything(0, verbose=False)
-            module = DynamicsModule(build_model(args.arch, M), cfg.lr, cfg.weight_decay, H)
+            module = DynamicsModule(SeedEnsemble([build_model(args.arch, M)]), cfg.lr, cfg.weight_decay, H)
             trainer = make_trainer(Curriculum([Phase(H, epochs, cfg.lr, cfg.weight_decay)]), [timer], d / "ckpt")
             trainer.fit(module, window_loader(train_set, batch, shuffle_seed=0), window_loader(val_set, VAL_BATCH))
         # min over epochs: the least disturbed by other load; the ratio pairs adjacent epochs

@@ -159,9 +159,10 @@ class BlockWindows(Dataset):
         return len(self.starts)
 
     def batch(self, idx: torch.Tensor) -> Window:
-        """Windows ``idx (B,)`` -> ``(B x L x M x 9, B x H x M x 9, B)``."""
-        w = self.blocks[self.starts[idx].unsqueeze(-1) + self._offsets]  # B x (L+H) x M x 9
-        return w[:, : self.history], w[:, self.history :], self.class_index[idx]
+        """Windows ``idx (B,)`` -> ``(B x L x M x 9, B x H x M x 9, B)``; an ``E x B`` index
+        (one batch per ensemble member) gives ``E x B x ...``."""
+        w = self.blocks[self.starts[idx].unsqueeze(-1) + self._offsets]  # ... x (L+H) x M x 9
+        return w[..., : self.history, :, :], w[..., self.history :, :, :], self.class_index[idx]
 
     def __getitems__(self, indices: Sequence[int]) -> Window:
         return self.batch(torch.as_tensor(indices, dtype=torch.int64))
@@ -202,11 +203,38 @@ class EpochShuffle(Sampler[int]):
         return iter(torch.randperm(self.n, generator=g).tolist())
 
 
-def window_loader(dataset: BlockWindows, batch_size: int, shuffle_seed: Optional[int] = None) -> DataLoader:
+class EnsembleBatches(Sampler[torch.Tensor]):
+    """Per step an ``E x B`` index: row ``e`` is the batch of :class:`EpochShuffle` with
+    ``seeds[e]`` (the batches a single-seed run of that seed sees), so each member of a
+    :class:`~pipeline.models.ensemble.SeedEnsemble` trains on its own shuffle.  Lightning calls
+    ``set_epoch`` on the DataLoader's ``batch_sampler``."""
+
+    def __init__(self, n: int, seeds: Sequence[int], batch_size: int) -> None:
+        self.shuffles = [EpochShuffle(n, s) for s in seeds]
+        self.n, self.batch_size = n, batch_size
+
+    def set_epoch(self, epoch: int) -> None:
+        for s in self.shuffles:
+            s.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return (self.n + self.batch_size - 1) // self.batch_size
+
+    def __iter__(self) -> Iterator[torch.Tensor]:
+        orders = torch.tensor([list(s) for s in self.shuffles], dtype=torch.int64)  # E x n
+        return iter(orders.split(self.batch_size, dim=1))
+
+
+def window_loader(dataset: BlockWindows, batch_size: int, shuffle_seed: Optional[int] = None,
+                  ensemble_seeds: Optional[Sequence[int]] = None) -> DataLoader:
     """Batches of windows, gathered in one index per batch (no per-sample collation).
 
     ``shuffle_seed``: shuffle with :class:`EpochShuffle` (training); None keeps the order.
+    ``ensemble_seeds``: ``E x B`` batches, one shuffle per seed (:class:`EnsembleBatches`).
     """
+    if ensemble_seeds is not None:
+        return DataLoader(dataset, batch_sampler=EnsembleBatches(len(dataset), ensemble_seeds, batch_size),
+                          collate_fn=identity_collate, num_workers=0)
     order: Sampler[int] = (SequentialSampler(dataset) if shuffle_seed is None
                            else EpochShuffle(len(dataset), shuffle_seed))
     return DataLoader(dataset, batch_sampler=BatchSampler(order, batch_size, drop_last=False),

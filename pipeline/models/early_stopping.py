@@ -10,7 +10,6 @@ part of the callback's checkpoint state, so a resumed run selects the same epoch
 
 from __future__ import annotations
 
-import copy
 from typing import Any, Dict, List, Optional
 
 import lightning.pytorch as pl
@@ -20,14 +19,16 @@ from pipeline.models.curriculum import Curriculum
 
 
 class BestValidation(pl.Callback):
-    """Restore, at the end of training, the weights of the best final-horizon ``val_loss_h``."""
+    """Restore, at the end of training, each member's weights of its best final-horizon
+    ``val_loss_h`` (the members of a :class:`~pipeline.models.ensemble.SeedEnsemble` choose
+    their epochs independently, as separate runs would)."""
 
     def __init__(self, curriculum: Curriculum) -> None:
         super().__init__()
         self.curriculum = curriculum
-        self.best_loss = float("inf")
-        self.best_epoch = -1
-        self.best_state: Optional[Dict[str, Any]] = None
+        self.best_loss: List[float] = []
+        self.best_epoch: List[int] = []
+        self.best_state: List[Optional[Dict[str, Any]]] = []
 
     @property
     def state_key(self) -> str:
@@ -38,22 +39,28 @@ class BestValidation(pl.Callback):
         epoch = trainer.current_epoch
         if self.curriculum.phase_at(epoch).horizon != self.curriculum.max_horizon:
             return
-        loss = pl_module.epoch_metrics()["val_loss_h"]
-        if loss == loss and loss < self.best_loss:  # not NaN
-            self.best_loss, self.best_epoch = float(loss), epoch
-            self.best_state = copy.deepcopy(pl_module.model.state_dict())
+        metrics = pl_module.member_metrics()
+        if not self.best_loss:
+            self.best_loss, self.best_epoch = [float("inf")] * len(metrics), [-1] * len(metrics)
+            self.best_state = [None] * len(metrics)
+        for e, m in enumerate(metrics):
+            loss = m["val_loss_h"]
+            if loss == loss and loss < self.best_loss[e]:  # not NaN
+                self.best_loss[e], self.best_epoch[e] = float(loss), epoch
+                self.best_state[e] = pl_module.model.member_state(e)
 
     def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        if self.best_state is not None:
-            pl_module.model.load_state_dict(self.best_state)
+        for e, state in enumerate(self.best_state):
+            if state is not None:
+                pl_module.model.load_member_state(e, state)
 
     def state_dict(self) -> Dict[str, Any]:
         return {"best_loss": self.best_loss, "best_epoch": self.best_epoch, "best_state": self.best_state}
 
     def load_state_dict(self, state: Dict[str, Any]) -> None:
-        self.best_loss = state["best_loss"]
-        self.best_epoch = state["best_epoch"]
-        self.best_state = state["best_state"]
+        self.best_loss = list(state["best_loss"])
+        self.best_epoch = list(state["best_epoch"])
+        self.best_state = list(state["best_state"])
 
 
 def early_stopping_callbacks(params: Params, curriculum: Curriculum) -> List[pl.Callback]:

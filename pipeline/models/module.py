@@ -1,22 +1,29 @@
-"""The LightningModule: the recursive multi-step loss over :func:`rollout`.
+"""The LightningModule: the recursive multi-step loss over :func:`rollout`, for the seeds of
+one variant at once (a :class:`~pipeline.models.ensemble.SeedEnsemble` of ``E`` members).
 
 Loss: MSE between the rolled-out ``Δp̂`` and the measured ``Δp`` of the first ``horizon``
-future blocks, in normalised units.  ``horizon`` is set each epoch by the
+future blocks, in normalised units, per member; the optimised loss is the members' sum, so
+each member gets the gradient of its own loss.  ``horizon`` is set each epoch by the
 :class:`~pipeline.models.curriculum.Curriculum` callback.  Validation rolls out to
 ``max_horizon`` (``train.horizon``) once and reports both the loss at the current horizon
 (``val_loss``) and at ``max_horizon`` (``val_loss_h``, comparable across epochs: monitor it
 for pruning/early stopping).  ``train_loss``, ``horizon`` and ``lr`` are logged per epoch.
+
+Metric names: one member logs ``train_loss``, ``val_loss``, ``val_loss_h``; with several, each
+is prefixed by its seed (``seed3/val_loss``) and :class:`~pipeline.models.train.SeedLogger`
+routes it to that seed's DVCLive directory.  ``horizon`` and ``lr`` are shared.
 """
 
 from __future__ import annotations
 
-from typing import Dict, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import lightning.pytorch as pl
 import torch
 
 from pipeline.data.blocks import FEATURES
 from pipeline.models.base import BlockDynamics
+from pipeline.models.ensemble import SeedEnsemble
 from pipeline.models.rollout import rollout
 
 Batch = Tuple[torch.Tensor, torch.Tensor, torch.Tensor]
@@ -28,70 +35,97 @@ def multistep_loss(model: BlockDynamics, history: torch.Tensor, future: torch.Te
     return torch.mean((pred - future[..., FEATURES["dp"]]) ** 2)
 
 
-class DynamicsModule(pl.LightningModule):
-    """Trains a :class:`BlockDynamics` with Adam on the recursive multi-step loss."""
+def member_losses(ensemble: SeedEnsemble, history: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+    """Each member's :func:`multistep_loss` on its own batch: ``E x B x L x M x 9`` history,
+    ``E x B x H x M x 9`` future -> ``E``."""
+    pred = ensemble.rollout(history, future[..., FEATURES["f_r"]])
+    return ((pred - future[..., FEATURES["dp"]]) ** 2).mean(dim=(1, 2, 3, 4))
 
-    def __init__(self, model: BlockDynamics, lr: float, weight_decay: float, max_horizon: int) -> None:
+
+class DynamicsModule(pl.LightningModule):
+    """Trains the members of a :class:`SeedEnsemble` with Adam on the recursive multi-step loss."""
+
+    def __init__(self, model: SeedEnsemble, lr: float, weight_decay: float, max_horizon: int,
+                 seeds: Optional[Sequence[int]] = None) -> None:
         super().__init__()
         self.model = model
+        self.seeds = list(seeds) if seeds is not None else list(range(model.size))
+        if len(self.seeds) != model.size:
+            raise ValueError(f"DynamicsModule: {model.size} members but seeds {self.seeds}")
         self.lr, self.weight_decay = lr, weight_decay
         self.max_horizon = max_horizon
         self.horizon = max_horizon  # the Curriculum callback sets it each epoch
         self._val_sums: Dict[str, torch.Tensor] = {}
-        self._train_sum, self._train_n = torch.zeros(()), 0
+        self._train_sum, self._train_n = torch.zeros(model.size), 0
+
+    def metric_name(self, name: str, e: int) -> str:
+        """``name`` of member ``e``: as is for a single member, else ``seed<s>/name``."""
+        return name if self.model.size == 1 else f"seed{self.seeds[e]}/{name}"
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
-        # foreach: one multi-tensor update instead of a Python loop over the parameters (the
-        # same numbers, bit for bit; ~20% of a step at these small sizes)
+        # foreach: one multi-tensor update instead of a Python loop over the parameters; not
+        # fused=True, which does not bump the parameters' versions (the rollout's cached
+        # inference weights would go stale).  Adam is elementwise: stacked members stay independent.
         return torch.optim.Adam(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay, foreach=True)
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
         history, future, _ = batch
-        loss = multistep_loss(self.model, history, future[:, : self.horizon])
+        if history.dim() == 4:  # a single member's B x ... batch
+            history, future = history.unsqueeze(0), future.unsqueeze(0)
+        losses = member_losses(self.model, history, future[:, :, : self.horizon])
         # accumulated by hand: a per-step self.log costs ~1.7 ms, a third of a step
-        self._train_sum += loss.detach() * len(history)
-        self._train_n += len(history)
-        return loss
+        self._train_sum += losses.detach() * history.shape[1]
+        self._train_n += history.shape[1]
+        return losses.sum()
 
     def on_train_epoch_start(self) -> None:
-        self._train_sum, self._train_n = torch.zeros(()), 0
+        self._train_sum, self._train_n = torch.zeros(self.model.size), 0
         self.log("horizon", float(self.horizon), on_step=False, on_epoch=True)
         self.log("lr", self.current_lr(), on_step=False, on_epoch=True)
 
     def on_train_epoch_end(self) -> None:
-        self.log("train_loss", self.epoch_metrics()["train_loss"])
+        for e, m in enumerate(self.member_metrics()):
+            self.log(self.metric_name("train_loss", e), m["train_loss"])
 
     def on_validation_epoch_start(self) -> None:
-        self._val_sums = {"n": torch.zeros(()), "cur": torch.zeros(()), "max": torch.zeros(())}
+        E = self.model.size
+        self._val_sums = {"n": torch.zeros(()), "cur": torch.zeros(E), "max": torch.zeros(E)}
+        self._val_members = self.model.members()
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
         history, future, _ = batch
-        pred = rollout(self.model, history, future[..., FEATURES["f_r"]])
-        # per-window mean over its M x 3 entries of each block: B x H
-        err = ((pred - future[..., FEATURES["dp"]]) ** 2).mean(dim=(-1, -2))
         s = self._val_sums
         s["n"] += len(history)
-        s["cur"] += err[:, : self.horizon].mean(dim=1).sum()
-        s["max"] += err[:, : self.max_horizon].mean(dim=1).sum()
+        for e, member in enumerate(self._val_members):
+            pred = rollout(member, history, future[..., FEATURES["f_r"]])
+            # per-window mean over its M x 3 entries of each block: B x H
+            err = ((pred - future[..., FEATURES["dp"]]) ** 2).mean(dim=(-1, -2))
+            s["cur"][e] += err[:, : self.horizon].mean(dim=1).sum()
+            s["max"][e] += err[:, : self.max_horizon].mean(dim=1).sum()
 
     def on_validation_epoch_end(self) -> None:
-        m = self.epoch_metrics()
-        self.log("val_loss", m["val_loss"])
-        self.log("val_loss_h", m["val_loss_h"])
+        for e, m in enumerate(self.member_metrics()):
+            self.log(self.metric_name("val_loss", e), m["val_loss"])
+            self.log(self.metric_name("val_loss_h", e), m["val_loss_h"])
 
     def current_lr(self) -> float:
         return float(self.optimizers(use_pl_optimizer=False).param_groups[0]["lr"])
 
-    def epoch_metrics(self) -> Dict[str, float]:
-        """The current epoch's ``train_loss`` (mean over its windows so far), the last
-        validation's ``val_loss`` / ``val_loss_h``, ``horizon`` and ``lr`` (exact floats)."""
+    def member_metrics(self) -> List[Dict[str, float]]:
+        """Per member: the current epoch's ``train_loss`` (mean over its windows so far), the
+        last validation's ``val_loss`` / ``val_loss_h``, ``horizon`` and ``lr`` (exact floats)."""
         nan = float("nan")
         s = self._val_sums
         val_n = float(s["n"]) if s else 0.0
-        return {
-            "train_loss": float(self._train_sum) / self._train_n if self._train_n else nan,
-            "val_loss": float(s["cur"]) / val_n if val_n else nan,
-            "val_loss_h": float(s["max"]) / val_n if val_n else nan,
+        lr = self.current_lr()
+        return [{
+            "train_loss": float(self._train_sum[e]) / self._train_n if self._train_n else nan,
+            "val_loss": float(s["cur"][e]) / val_n if val_n else nan,
+            "val_loss_h": float(s["max"][e]) / val_n if val_n else nan,
             "horizon": int(self.horizon),
-            "lr": self.current_lr(),
-        }
+            "lr": lr,
+        } for e in range(self.model.size)]
+
+    def epoch_metrics(self, member: int = 0) -> Dict[str, float]:
+        """:meth:`member_metrics` of one member (the first by default)."""
+        return self.member_metrics()[member]

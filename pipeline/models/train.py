@@ -1,24 +1,26 @@
-"""Training one model variant for one seed with Lightning (the ``train`` stage's function).
+"""Training one model variant with Lightning (the ``train`` stage's function).
 
-:func:`train_variant` builds the model of ``params.models[name]``, the windows of
-``blocks_dir/{train,val}.npz`` (``L = preprocess.history_blocks``, ``H = train.horizon``)
-and the variant's schedule (:mod:`pipeline.models.curriculum`), and fits a
-:class:`~pipeline.models.module.DynamicsModule`.
+:func:`train_group` builds the models of ``params.models[name]`` for a group of seeds, the
+windows of ``blocks_dir/{train,val}.npz`` (``L = preprocess.history_blocks``,
+``H = train.horizon``) and the variant's schedule (:mod:`pipeline.models.curriculum`), and
+fits a :class:`~pipeline.models.module.DynamicsModule` over their
+:class:`~pipeline.models.ensemble.SeedEnsemble`: the seeds train at once, each on its own
+shuffle, with its own loss and best epoch.  :func:`train_variant` is one seed (tuning);
+:func:`train_seeds` splits ``train.seeds`` over ``train.workers`` processes (the stage).
 
-Logged with DVCLive's Lightning logger (:func:`live_logger`): one DVCLive directory per
+Logged with DVCLive's Lightning logger (:func:`live_loggers`): one DVCLive directory per
 seed (``metrics.json`` = the last epoch, ``plots/metrics/<name>.tsv`` = one row per epoch,
 ``step`` = optimizer steps), which ``dvc exp show`` / ``dvc plots show`` read.
-:func:`train_seeds` trains the seeds of ``train.seeds`` in ``train.workers`` processes.
 
-Reproducible: ``seed_everything(seed)``, ``deterministic=True``, no DataLoader workers,
-``train.num_threads`` threads, and a shuffle that depends only on (seed, epoch): a seed's
-run is the same in any process, so results do not depend on ``train.workers``.
+Reproducible: ``seed_everything(seed)`` before each member is built, ``deterministic=True``,
+no DataLoader workers, ``train.num_threads`` threads, and a shuffle that depends only on
+(seed, epoch); no arithmetic mixes the members, so a seed's files are the same in any group
+and process: results do not depend on ``train.workers``.
 Resumable: DVC deletes a stage's outs before it runs, so the checkpoint lives outside them,
-in ``<cache_dir>/<name>/seed<s>-<hash>/last.ckpt`` (hash of the variant's and the train
-params, L and the data's stats.json); an interrupted run resumes from it, a finished run
-deletes it.  The DVCLive directory lives next to the checkpoint while training (a resumed
-run appends to it) and is copied to ``live_dir`` at the end.
-"""
+in ``<cache_dir>/<name>/seed<s...>-<hash>/last.ckpt`` (hash of the variant's and the train
+params, L, the data's stats.json and the group's seeds); an interrupted run resumes from it,
+a finished run deletes it.  The DVCLive directories live next to the checkpoint while
+training (a resumed run appends to them) and are copied to the ``live_dirs`` at the end."""
 
 from __future__ import annotations
 
@@ -51,6 +53,7 @@ from pipeline.data.normalise import Normalizer
 from pipeline.models.early_stopping import early_stopping_callbacks
 from pipeline.models.curriculum import Curriculum, phases_for
 from pipeline.models.io import save_model
+from pipeline.models.ensemble import SeedEnsemble
 from pipeline.models.module import DynamicsModule
 from pipeline.models.registry import build_model
 
@@ -80,9 +83,11 @@ class EpochBar(pl.Callback):
 
     def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if self.bar is not None:
-            m = pl_module.epoch_metrics()
-            self.bar.set_postfix_str(f"H={m['horizon']} lr={m['lr']:.1e} train={m['train_loss']:.4f} "
-                                     f"val={m['val_loss']:.4f}", refresh=False)
+            ms = pl_module.member_metrics()
+            train = "/".join(f"{m['train_loss']:.4f}" for m in ms)
+            val = "/".join(f"{m['val_loss']:.4f}" for m in ms)
+            self.bar.set_postfix_str(f"H={ms[0]['horizon']} lr={ms[0]['lr']:.1e} train={train} val={val}",
+                                     refresh=False)
             self.bar.update(1)
 
     def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
@@ -222,8 +227,58 @@ def train_variant(
     ``train_windows``, ``val_windows``, ``seconds``, ``resumed``, ``curve`` (the rows).
     Raises :class:`TrainingInterrupted` if a callback stops the run early.
     """
-    blocks_dir, out_dir = Path(blocks_dir), Path(out_dir)
+    return train_group(params, name, blocks_dir, {seed: out_dir}, {seed: live_dir}, callbacks=callbacks,
+                       resume=resume, cache_dir=cache_dir, progress=progress, position=position)[seed]
+
+
+class SeedLogger(DVCLiveLogger):
+    """DVCLive's Lightning logger for one seed of an ensemble run: it keeps the metrics named
+    ``seed<s>/...`` (prefix removed) and the shared ones (no ``seed`` prefix), drops the
+    other seeds'."""
+
+    def __init__(self, seed: int, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.prefix = f"seed{seed}/"
+
+    def log_metrics(self, metrics: Dict[str, Any], step: Optional[int] = None) -> None:
+        mine = {(k[len(self.prefix):] if k.startswith(self.prefix) else k): v for k, v in metrics.items()
+                if k.startswith(self.prefix) or not k.startswith("seed")}
+        super().log_metrics(mine, step)
+
+
+def live_loggers(live_dirs: Sequence[Path], seeds: Sequence[int], resume: bool) -> List[DVCLiveLogger]:
+    """One DVCLive logger per seed (:func:`live_logger`; :class:`SeedLogger` for several)."""
+    if len(seeds) == 1:
+        return [live_logger(live_dirs[0], resume)]
+    return [SeedLogger(seed, experiment=StageLive(dir=str(d), resume=resume, save_dvc_exp=False, dvcyaml=None,
+                                                  report=None))
+            for seed, d in zip(seeds, live_dirs)]
+
+
+def train_group(
+    params: Params,
+    name: str,
+    blocks_dir: Path | str,
+    out_dirs: Dict[int, Path | str],
+    live_dirs: Optional[Dict[int, Optional[Path | str]]] = None,
+    callbacks: Sequence[pl.Callback] = (),
+    resume: bool = True,
+    cache_dir: Path | str | None = None,
+    progress: bool = False,
+    position: int = 0,
+) -> Dict[int, Dict[str, Any]]:
+    """Train variant ``name`` for the seeds of ``out_dirs`` at once, as one
+    :class:`~pipeline.models.ensemble.SeedEnsemble` (each seed's model, batches, losses and
+    chosen epoch its own; the same files as separate runs of each seed).
+
+    Per seed ``s``: ``out_dirs[s]/model.pt`` and ``curve.csv``, its DVCLive directory into
+    ``live_dirs[s]`` (None: not kept).  The other arguments and the results (per seed) are
+    those of :func:`train_variant`.
+    """
+    blocks_dir = Path(blocks_dir)
     _check_inputs(params, name, blocks_dir)
+    seeds = list(out_dirs)
+    live_dirs = live_dirs or {}
     cfg, tc = params.models[name], params.train
     L, H = params.preprocess.history_blocks, tc.horizon
     curriculum = Curriculum(phases_for(cfg, tc))
@@ -237,72 +292,86 @@ def train_variant(
                          f"{train_set.path} has blocks of {train_set.block_size} steps")
 
     torch.set_num_threads(tc.num_threads)
-    ckpt_dir = Path(cache_dir or DEFAULT_CACHE) / name / f"seed{seed}-{run_key(params, name, blocks_dir, seed)}"
+    keys = "-".join(run_key(params, name, blocks_dir, s) for s in seeds)
+    tag = "_".join(str(s) for s in seeds)
+    ckpt_dir = Path(cache_dir or DEFAULT_CACHE) / name / f"seed{tag}-{hashlib.sha256(keys.encode()).hexdigest()[:16]}"
     if not resume and ckpt_dir.exists():
         shutil.rmtree(ckpt_dir)
     last = ckpt_dir / "last.ckpt"
     resumed = resume and last.exists()
-    run_live = ckpt_dir / "live"
+    run_lives = [ckpt_dir / "live" / f"seed{s}" for s in seeds]
 
     start = time.perf_counter()
     with quiet_lightning():
-        pl.seed_everything(seed, workers=True, verbose=False)
-        model = build_model(cfg.arch, train_set.block_size, pairing="paper" if cfg.arch == "lstm_dl" else tc.pairing)
-        if hasattr(model, "set_normalizer"):  # structured variants compute their prior in physical units
-            model.set_normalizer(Normalizer.load(blocks_dir / "stats.json"), 1.0 / params.sim.control_hz)
-        module = DynamicsModule(model, curriculum.phases[0].lr, curriculum.phases[0].weight_decay, H)
-        bar = [EpochBar(f"{name} seed {seed}", position)] if progress else []
+        members = []
+        for seed in seeds:  # each member initialised exactly as a single-seed run of its seed
+            pl.seed_everything(seed, workers=True, verbose=False)
+            model = build_model(cfg.arch, train_set.block_size, pairing="paper" if cfg.arch == "lstm_dl" else tc.pairing)
+            if hasattr(model, "set_normalizer"):  # structured variants compute their prior in physical units
+                model.set_normalizer(Normalizer.load(blocks_dir / "stats.json"), 1.0 / params.sim.control_hz)
+            members.append(model)
+        pl.seed_everything(seeds[0], workers=True, verbose=False)
+        ensemble = SeedEnsemble(members)
+        module = DynamicsModule(ensemble, curriculum.phases[0].lr, curriculum.phases[0].weight_decay, H, seeds)
+        label = f"{name} seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
+        bar = [EpochBar(label, position)] if progress else []
         trainer = make_trainer(curriculum, [*bar, *callbacks, *early_stopping_callbacks(params, curriculum)], ckpt_dir,
-                               live_logger(run_live, resumed))
+                               live_loggers(run_lives, seeds, resumed))
         trainer.fit(
             module,
-            train_dataloaders=window_loader(train_set, tc.batch_size, shuffle_seed=seed),
+            train_dataloaders=window_loader(train_set, tc.batch_size, ensemble_seeds=seeds),
             val_dataloaders=window_loader(val_set, VAL_BATCH),
             ckpt_path=str(last) if resumed else None,
         )
     if trainer.current_epoch < curriculum.total_epochs:
         raise TrainingInterrupted(
-            f"models.{name} seed {seed}: stopped after epoch {trainer.current_epoch} of "
-            f"{curriculum.total_epochs}; resume from {last}"
+            f"models.{name} seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}: stopped after epoch "
+            f"{trainer.current_epoch} of {curriculum.total_epochs}; resume from {last}"
         )
-    rows = read_curve(run_live)
-    final = module.epoch_metrics()  # exact floats (DVCLive's files hold the logged float32)
-    metrics = {
-        "val_loss": final["val_loss_h"],
-        "train_loss": final["train_loss"], "epochs": curriculum.total_epochs,
-        "train_windows": len(train_set), "val_windows": len(val_set),
-        "seconds": time.perf_counter() - start, "resumed": resumed,
-    }
-    info = {
-        "name": name, "label": cfg.label or name, "seed": seed, "M": train_set.block_size,
-        "history_blocks": L, "horizon": H, "classes": train_set.classes,
-        # no timing or resume flag: the same run gives the same file
-        "metrics": {k: v for k, v in metrics.items() if k not in ("seconds", "resumed")},
-    }
-    save_model(out_dir, model, info)
-    write_curve(out_dir / CURVE_FILE, rows)
-    if live_dir is not None:
-        shutil.rmtree(live_dir, ignore_errors=True)
-        shutil.copytree(run_live, live_dir)
+    seconds = time.perf_counter() - start
+    results: Dict[int, Dict[str, Any]] = {}
+    for seed, model, final, run_live in zip(seeds, ensemble.members(), module.member_metrics(), run_lives):
+        rows = read_curve(run_live)
+        metrics = {  # exact floats (DVCLive's files hold the logged float32)
+            "val_loss": final["val_loss_h"],
+            "train_loss": final["train_loss"], "epochs": curriculum.total_epochs,
+            "train_windows": len(train_set), "val_windows": len(val_set),
+            "seconds": seconds, "resumed": resumed,
+        }
+        info = {
+            "name": name, "label": cfg.label or name, "seed": seed, "M": train_set.block_size,
+            "history_blocks": L, "horizon": H, "classes": train_set.classes,
+            # no timing or resume flag: the same run gives the same file
+            "metrics": {k: v for k, v in metrics.items() if k not in ("seconds", "resumed")},
+        }
+        out_dir = Path(out_dirs[seed])
+        save_model(out_dir, model, info)
+        write_curve(out_dir / CURVE_FILE, rows)
+        live_dir = live_dirs.get(seed)
+        if live_dir is not None:
+            shutil.rmtree(live_dir, ignore_errors=True)
+            shutil.copytree(run_live, live_dir)
+        results[seed] = {**metrics, "curve": rows}
     shutil.rmtree(ckpt_dir, ignore_errors=True)
-    return {**metrics, "curve": rows}
+    return results
 
 
-def _train_one(job: Dict[str, Any]) -> Dict[str, Any]:
-    """One seed's :func:`train_variant` in a worker process (``train.num_threads`` threads)."""
-    return train_variant(**job)
+def _train_group(job: Dict[str, Any]) -> Dict[int, Dict[str, Any]]:
+    """One group of seeds' :func:`train_group` in a worker process (``train.num_threads`` threads)."""
+    return train_group(**job)
 
 
 def train_seeds(
     params: Params, name: str, blocks_dir: Path | str, model_dir: Path | str, live_root: Path | str,
     workers: Optional[int] = None, cache_dir: Path | str | None = None, progress: bool = True,
 ) -> Dict[int, Dict[str, Any]]:
-    """:func:`train_variant` for every seed of ``train.seeds`` into ``model_dir/seed<s>/``, its
-    DVCLive directory into ``live_root/seed<s>/`` (the DVC metrics and plots).
+    """Every seed of ``train.seeds`` into ``model_dir/seed<s>/``, its DVCLive directory into
+    ``live_root/seed<s>/`` (the DVC metrics and plots).
 
-    The seeds run in ``workers`` (default ``train.workers``) spawned processes of
-    ``train.num_threads`` threads each; a seed's run does not depend on the process it runs
-    in, so every worker count gives the same files.
+    The seeds are split over ``workers`` (default ``train.workers``) processes of
+    ``train.num_threads`` threads each, seed ``i`` to worker ``i % workers``; a worker trains
+    its seeds as one ensemble (:func:`train_group`).  A seed's result does not depend on the
+    ensemble it is trained in, so every worker count gives the same files.
     """
     if name not in params.models:
         raise KeyError(f"models.{name}: no such model variant (have {', '.join(params.models)})")
@@ -312,19 +381,21 @@ def train_seeds(
     workers = min(params.train.workers if workers is None else workers, len(seeds))
     if workers < 1:
         raise ValueError(f"train.workers: must be >= 1, got {workers}")
-    jobs = [dict(params=params, name=name, blocks_dir=blocks_dir, out_dir=Path(model_dir) / f"seed{seed}",
-                 seed=seed, progress=progress, live_dir=Path(live_root) / f"seed{seed}", position=i % workers,
-                 cache_dir=cache_dir)
-            for i, seed in enumerate(seeds)]
-    # seed i runs in worker i % workers; worker 0 is this process (already imported: a
-    # spawned worker spends seconds importing torch and Lightning while this one trains)
-    mine = [job for job in jobs if job["position"] == 0]
+    jobs = [dict(params=params, name=name, blocks_dir=blocks_dir,
+                 out_dirs={s: Path(model_dir) / f"seed{s}" for s in seeds[w::workers]},
+                 live_dirs={s: Path(live_root) / f"seed{s}" for s in seeds[w::workers]},
+                 progress=progress, position=w, cache_dir=cache_dir)
+            for w in range(workers)]
+    # worker 0 is this process (already imported: a spawned worker spends seconds importing
+    # torch and Lightning while this one trains)
     if workers == 1:
-        return {job["seed"]: _train_one(job) for job in mine}
-    # spawn, not fork: a forked OpenMP/torch thread pool can deadlock the child
-    ctx = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(workers - 1, mp_context=ctx) as pool:
-        futures = {job["seed"]: pool.submit(_train_one, job) for job in jobs if job["position"] != 0}
-        results = {job["seed"]: _train_one(job) for job in mine}
-        results.update({seed: f.result() for seed, f in futures.items()})
+        results = _train_group(jobs[0])
+    else:
+        # spawn, not fork: a forked OpenMP/torch thread pool can deadlock the child
+        ctx = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(workers - 1, mp_context=ctx) as pool:
+            futures = [pool.submit(_train_group, job) for job in jobs[1:]]
+            results = _train_group(jobs[0])
+            for f in futures:
+                results.update(f.result())
     return {seed: results[seed] for seed in seeds}

@@ -1,0 +1,108 @@
+"""The seeds of one variant trained at once: ``E`` models of the same arch and sizes.
+
+:class:`SeedEnsemble` holds one model per seed.  Each member is built exactly as a
+single-seed run builds it (``seed_everything(seed)`` then the model), trains on its own
+shuffle of the windows, and has its own loss; only the arithmetic is batched:
+
+- LSTM archs (:func:`pipeline.models.fused.supports_fused`): the members' weights are stacked
+  into ``E x ...`` parameters and the multi-step rollout runs for all of them in one
+  :class:`~pipeline.models.fused.LSTMRollout` (one ``bmm`` per product, a hand-written
+  backward).  Adam is elementwise, so one optimizer over the stacked parameters updates each
+  member as its own optimizer would.
+- other archs: the members are kept as they are and rolled out one after the other.
+
+No arithmetic mixes the members, so a member's result is the same in any ensemble, of any
+size (``tests/test_ensemble.py``): how the seeds are grouped into processes does not change
+the files.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Dict, List, Sequence
+
+import torch
+from torch import nn
+
+from pipeline.models.base import BlockDynamics
+from pipeline.models.fused import LSTMRollout, lstm_weights, supports_fused
+from pipeline.models.rollout import rollout
+
+
+class SeedEnsemble(nn.Module):
+    """``E`` models (one per seed) of one arch and sizes; :meth:`rollout` is batched over them."""
+
+    def __init__(self, members: Sequence[BlockDynamics]) -> None:
+        super().__init__()
+        if not members:
+            raise ValueError("SeedEnsemble: needs at least one model")
+        sizes = {(type(m), m.block_size, m.pairing, tuple(sorted(m.sizes().items()))) for m in members}
+        if len(sizes) != 1:
+            raise ValueError("SeedEnsemble: the models must have the same arch and sizes")
+        self.size = len(members)
+        self.fused = supports_fused(members[0])
+        if self.fused:
+            # the members stay as templates (their structure, buffers, prior), not as parameters
+            self._templates: List[BlockDynamics] = list(members)
+            self.weights = nn.ParameterList(
+                nn.Parameter(torch.stack([w.detach() for w in ws])) for ws in zip(*(lstm_weights(m) for m in members))
+            )
+            self._stacked_of = {id(w): self.weights[i] for i, w in enumerate(lstm_weights(members[0]))}
+        else:
+            self.members_ = nn.ModuleList(members)
+
+    def rollout(self, history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
+        """``history: E x B x L x M x 9``, ``future_f_r: E x B x H x M x 3`` (normalised, member
+        ``e`` on its own batch) -> ``E x B x H x M x 3`` predicted ``Δp̂``."""
+        if history.shape[0] != self.size or future_f_r.shape[0] != self.size:
+            raise ValueError(f"SeedEnsemble.rollout: {self.size} members, history {tuple(history.shape)}, "
+                             f"future_f_r {tuple(future_f_r.shape)}")
+        if not self.fused:
+            return torch.stack([rollout(m, history[e], future_f_r[e]) for e, m in enumerate(self.members_)])
+        E, B, L, M, _ = history.shape
+        H = future_f_r.shape[2]
+        future_f_r = future_f_r.to(history.dtype)
+        prior = None
+        if hasattr(self._templates[0], "prior"):
+            prior = torch.stack([m.prior(history[e], future_f_r[e]) for e, m in enumerate(self._templates)])
+            prior = prior.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1)  # E x H x 3M x B
+        preds = LSTMRollout.apply(history, future_f_r, prior, *self.weights)  # E x H x 3M x B
+        return preds.permute(0, 3, 1, 2).reshape(E, B, H, M, 3)
+
+    def members(self) -> List[BlockDynamics]:
+        """The ``E`` models with the current weights (the fused case copies them out of the
+        stacked parameters into the members)."""
+        if not self.fused:
+            return list(self.members_)
+        with torch.no_grad():
+            for e, m in enumerate(self._templates):
+                for w, stacked in zip(lstm_weights(m), self.weights):
+                    w.copy_(stacked[e])
+        return list(self._templates)
+
+    def param_groups(self) -> Dict[str, List[nn.Parameter]]:
+        """The members' named parameter groups (:meth:`BlockDynamics.param_groups`), each
+        group's parameters of every member (stacked: the stacked parameters)."""
+        if self.fused:
+            return {name: [self._stacked_of[id(p)] for p in params]
+                    for name, params in self._templates[0].param_groups().items()}
+        groups: Dict[str, List[nn.Parameter]] = {}
+        for m in self.members_:
+            for name, params in m.param_groups().items():
+                groups.setdefault(name, []).extend(params)
+        return groups
+
+    def member_state(self, e: int) -> Dict[str, torch.Tensor]:
+        """A copy of member ``e``'s trainable state (for keeping its best epoch)."""
+        if self.fused:
+            return {str(i): w[e].detach().clone() for i, w in enumerate(self.weights)}
+        return copy.deepcopy(self.members_[e].state_dict())
+
+    def load_member_state(self, e: int, state: Dict[str, torch.Tensor]) -> None:
+        """Restore member ``e`` from :meth:`member_state`."""
+        if self.fused:
+            with torch.no_grad():
+                for i, w in enumerate(self.weights):
+                    w[e].copy_(state[str(i)])
+        else:
+            self.members_[e].load_state_dict(state)

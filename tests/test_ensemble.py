@@ -1,0 +1,130 @@
+"""The seeds of a variant trained at once: the fused rollout's gradients equal autograd's, a
+member's numbers do not depend on its ensemble, each member sees its own shuffle, and each
+seed's DVCLive logger gets only its own metrics."""
+
+import copy
+
+import pytest
+import torch
+
+from pipeline.data.datasets import EnsembleBatches, EpochShuffle
+from pipeline.models.ensemble import SeedEnsemble
+from pipeline.models.fused import lstm_weights
+from pipeline.models.module import member_losses
+from pipeline.models.registry import build_model
+from pipeline.models.rollout import rollout
+
+M = 4
+
+
+def _members(arch, n, dtype=torch.float64):
+    out = []
+    for seed in range(n):
+        torch.manual_seed(seed)
+        m = build_model(arch, M)
+        if arch == "lstm_dl":  # its output layer starts at zero: give the residual a gradient path
+            torch.nn.init.normal_(m.output_layer.weight, std=0.3)
+        out.append(m.to(dtype))
+    return out
+
+
+def _batch(E, B, L, H, dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(E, B, L, M, 9, generator=g, dtype=dtype),
+            torch.randn(E, B, H, M, 9, generator=g, dtype=dtype))
+
+
+@pytest.mark.parametrize("arch", ["lstm", "lstm_dl", "rnn"])
+@pytest.mark.parametrize("L,H", [(2, 1), (3, 4)])
+def test_rollout_and_gradients_equal_autograd(arch, L, H):
+    members = _members(arch, 3)
+    history, future = _batch(3, 5, L, H)
+    ref_losses = torch.stack([
+        ((rollout(m, history[e], future[e, ..., 6:9]) - future[e, ..., :3]) ** 2).mean()
+        for e, m in enumerate(members)])
+    ref_losses.sum().backward()
+
+    ens = SeedEnsemble([copy.deepcopy(m) for m in members])
+    assert ens.fused == (arch != "rnn")
+    losses = member_losses(ens, history, future)
+    torch.testing.assert_close(losses, ref_losses.detach(), rtol=1e-12, atol=1e-14)
+    losses.sum().backward()
+    if ens.fused:  # member e's slice of each stacked parameter against its own model's gradient
+        for e, m in enumerate(members):
+            for w, stacked in zip(lstm_weights(m), ens.weights):
+                torch.testing.assert_close(stacked.grad[e], w.grad, rtol=1e-10, atol=1e-13)
+    else:
+        for m, trained in zip(members, ens.members()):
+            for w, p in zip(m.parameters(), trained.parameters()):
+                torch.testing.assert_close(p.grad, w.grad, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("arch", ["lstm", "rnn"])
+def test_member_results_do_not_depend_on_the_ensemble(arch):
+    """Bit for bit: the seeds' grouping into processes must not change the files."""
+    members = _members(arch, 3, torch.float32)
+    history, future = _batch(3, 16, 5, 5, torch.float32)
+
+    def run(idx):
+        ens = SeedEnsemble([copy.deepcopy(members[i]) for i in idx])
+        opt = torch.optim.Adam(ens.parameters(), lr=1e-3, weight_decay=1e-4, foreach=True)
+        for _ in range(3):
+            opt.zero_grad()
+            member_losses(ens, history[idx], future[idx]).sum().backward()
+            opt.step()
+        return {i: [p.detach().clone() for p in m.parameters()] for i, m in zip(idx, ens.members())}
+
+    together, alone, pair = run([0, 1, 2]), run([1]), run([2, 0])
+    for i, w in [(1, alone[1]), (2, pair[2]), (0, pair[0])]:
+        assert all(torch.equal(a, b) for a, b in zip(together[i], w)), i
+
+
+def test_member_state_round_trip_and_param_groups():
+    ens = SeedEnsemble(_members("lstm", 2, torch.float32))
+    state = ens.member_state(1)
+    with torch.no_grad():
+        for p in ens.parameters():
+            p.add_(1.0)
+    ens.load_member_state(1, state)
+    moved, restored = ens.members()
+    fresh = _members("lstm", 2, torch.float32)
+    assert all(torch.equal(a + 1.0, b) for a, b in zip(fresh[0].parameters(), moved.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(fresh[1].parameters(), restored.parameters()))
+    groups = ens.param_groups()
+    assert set(groups) == {"encoder", "transition", "decoder"}
+    assert sum(len(v) for v in groups.values()) == len(list(ens.parameters()))
+    with pytest.raises(ValueError, match="same arch and sizes"):
+        SeedEnsemble([build_model("lstm", M), build_model("lstm", M + 1)])
+
+
+def test_ensemble_batches_are_each_seeds_own_shuffle():
+    n, B, seeds = 23, 5, [4, 0, 9]
+    sampler = EnsembleBatches(n, seeds, B)
+    for epoch in (0, 3):
+        sampler.set_epoch(epoch)
+        batches = list(sampler)
+        assert len(batches) == len(sampler) == 5 and batches[-1].shape == (3, 3)
+        for e, seed in enumerate(seeds):
+            single = EpochShuffle(n, seed)
+            single.set_epoch(epoch)
+            assert torch.cat([b[e] for b in batches]).tolist() == list(single)
+
+
+def test_seed_logger_keeps_its_own_and_shared_metrics(tmp_path):
+    from pipeline.models.train import SeedLogger, StageLive
+
+    got = {}
+
+    class Probe(SeedLogger):
+        def __init__(self, seed):
+            super().__init__(seed, experiment=StageLive(dir=str(tmp_path / f"s{seed}"), save_dvc_exp=False,
+                                                        dvcyaml=None, report=None))
+
+    for seed in (3, 13):
+        logger = Probe(seed)
+        logger.log_metrics({"seed3/val_loss": 1.0, "seed13/val_loss": 2.0, "lr": 0.1, "epoch": 0}, step=0)
+        got[seed] = (tmp_path / f"s{seed}" / "plots" / "metrics").rglob("*.tsv")
+        names = sorted(p.relative_to(tmp_path / f"s{seed}" / "plots" / "metrics").as_posix() for p in got[seed])
+        assert names == ["epoch.tsv", "lr.tsv", "val/loss.tsv"], names
+        value = (tmp_path / f"s{seed}" / "plots" / "metrics" / "val" / "loss.tsv").read_text().splitlines()[1]
+        assert value.split("\t")[-1] == ("1.0" if seed == 3 else "2.0")
