@@ -9,7 +9,7 @@ import torch
 
 from pipeline.data.datasets import EnsembleBatches, EpochShuffle
 from pipeline.models.ensemble import SeedEnsemble
-from pipeline.models.fused import lstm_weights
+from pipeline.models.fused import model_weights
 from pipeline.models.module import member_losses
 from pipeline.models.registry import build_model
 from pipeline.models.rollout import rollout
@@ -45,18 +45,24 @@ def test_rollout_and_gradients_equal_autograd(arch, L, H):
     ref_losses.sum().backward()
 
     ens = SeedEnsemble([copy.deepcopy(m) for m in members])
-    assert ens.fused == (arch != "rnn")
+    assert ens.fused
     losses = member_losses(ens, history, future)
     torch.testing.assert_close(losses, ref_losses.detach(), rtol=1e-12, atol=1e-14)
     losses.sum().backward()
     if ens.fused:  # member e's slice of each stacked parameter against its own model's gradient
         for e, m in enumerate(members):
-            for w, stacked in zip(lstm_weights(m), ens.weights):
+            for w, stacked in zip(model_weights(m), ens.weights):
                 torch.testing.assert_close(stacked.grad[e], w.grad, rtol=1e-10, atol=1e-13)
-    else:
-        for m, trained in zip(members, ens.members()):
-            for w, p in zip(m.parameters(), trained.parameters()):
-                torch.testing.assert_close(p.grad, w.grad, rtol=1e-12, atol=1e-14)
+
+
+def test_unfused_models_train_through_autograd():
+    members = [build_model("lstm", M, pairing="next").double() for _ in range(2)]
+    history, future = _batch(2, 5, 3, 2)
+    ref = torch.stack([((rollout(m, history[e], future[e, ..., 6:9]) - future[e, ..., :3]) ** 2).mean()
+                       for e, m in enumerate(members)])
+    ens = SeedEnsemble(members)
+    assert not ens.fused and ens.members() == members
+    torch.testing.assert_close(member_losses(ens, history, future), ref)
 
 
 @pytest.mark.parametrize("arch", ["lstm", "rnn"])

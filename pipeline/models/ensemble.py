@@ -4,12 +4,13 @@
 single-seed run builds it (``seed_everything(seed)`` then the model), trains on its own
 shuffle of the windows, and has its own loss; only the arithmetic is batched:
 
-- LSTM archs (:func:`pipeline.models.fused.supports_fused`): the members' weights are stacked
-  into ``E x ...`` parameters and the multi-step rollout runs for all of them in one
-  :class:`~pipeline.models.fused.LSTMRollout` (one ``bmm`` per product, a hand-written
+- the paper's archs (:func:`pipeline.models.fused.layout_of`): the members' weights are
+  stacked into ``E x ...`` parameters and the multi-step rollout runs for all of them in one
+  :class:`~pipeline.models.fused.Rollout` (one ``bmm`` per product, a hand-written
   backward).  Adam is elementwise, so one optimizer over the stacked parameters updates each
   member as its own optimizer would.
-- other archs: the members are kept as they are and rolled out one after the other.
+- other models (e.g. the ``next`` pairing): the members are kept as they are and rolled out
+  one after the other, through autograd.
 
 No arithmetic mixes the members, so a member's result is the same in any ensemble, of any
 size (``tests/test_ensemble.py``): how the seeds are grouped into processes does not change
@@ -25,7 +26,7 @@ import torch
 from torch import nn
 
 from pipeline.models.base import BlockDynamics
-from pipeline.models.fused import LSTMRollout, lstm_weights, supports_fused
+from pipeline.models.fused import Rollout, layout_of, model_weights
 from pipeline.models.rollout import rollout
 
 
@@ -40,14 +41,15 @@ class SeedEnsemble(nn.Module):
         if len(sizes) != 1:
             raise ValueError("SeedEnsemble: the models must have the same arch and sizes")
         self.size = len(members)
-        self.fused = supports_fused(members[0])
+        self.layout = layout_of(members[0])
+        self.fused = self.layout is not None
         if self.fused:
             # the members stay as templates (their structure, buffers, prior), not as parameters
             self._templates: List[BlockDynamics] = list(members)
             self.weights = nn.ParameterList(
-                nn.Parameter(torch.stack([w.detach() for w in ws])) for ws in zip(*(lstm_weights(m) for m in members))
+                nn.Parameter(torch.stack([w.detach() for w in ws])) for ws in zip(*(model_weights(m) for m in members))
             )
-            self._stacked_of = {id(w): self.weights[i] for i, w in enumerate(lstm_weights(members[0]))}
+            self._stacked_of = {id(w): self.weights[i] for i, w in enumerate(model_weights(members[0]))}
         else:
             self.members_ = nn.ModuleList(members)
 
@@ -66,7 +68,7 @@ class SeedEnsemble(nn.Module):
         if hasattr(self._templates[0], "prior"):
             prior = torch.stack([m.prior(history[e], future_f_r[e]) for e, m in enumerate(self._templates)])
             prior = prior.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1)  # E x H x 3M x B
-        preds = LSTMRollout.apply(history, future_f_r, prior, *self.weights)  # E x H x 3M x B
+        preds = Rollout.apply(self.layout, history, future_f_r, prior, *self.weights)  # E x H x 3M x B
         return preds.permute(0, 3, 1, 2).reshape(E, B, H, M, 3)
 
     def members(self) -> List[BlockDynamics]:
@@ -76,7 +78,7 @@ class SeedEnsemble(nn.Module):
             return list(self.members_)
         with torch.no_grad():
             for e, m in enumerate(self._templates):
-                for w, stacked in zip(lstm_weights(m), self.weights):
+                for w, stacked in zip(model_weights(m), self.weights):
                     w.copy_(stacked[e])
         return list(self._templates)
 
