@@ -20,11 +20,12 @@ the files.
 from __future__ import annotations
 
 import copy
-from typing import Dict, List, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import torch
 from torch import nn
 
+from pipeline.data.blocks import FEATURES
 from pipeline.models.base import BlockDynamics
 from pipeline.models.fused import Rollout, layout_of, model_weights
 from pipeline.models.rollout import rollout
@@ -56,20 +57,38 @@ class SeedEnsemble(nn.Module):
     def rollout(self, history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
         """``history: E x B x L x M x 9``, ``future_f_r: E x B x H x M x 3`` (normalised, member
         ``e`` on its own batch) -> ``E x B x H x M x 3`` predicted ``Δp̂``."""
-        if history.shape[0] != self.size or future_f_r.shape[0] != self.size:
-            raise ValueError(f"SeedEnsemble.rollout: {self.size} members, history {tuple(history.shape)}, "
-                             f"future_f_r {tuple(future_f_r.shape)}")
         if not self.fused:
+            self._check(history, future_f_r)
             return torch.stack([rollout(m, history[e], future_f_r[e]) for e, m in enumerate(self.members_)])
-        E, B, L, M, _ = history.shape
+        E, B, _, M, _ = history.shape
+        preds = self._fused(history, future_f_r, None)  # E x H x 3M x B
+        return preds.permute(0, 3, 1, 2).reshape(E, B, -1, M, 3)
+
+    def losses(self, history: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+        """Each member's multi-step MSE on its own batch: ``history E x B x L x M x 9``,
+        ``future E x B x H x M x 9`` (its ``f_r`` drives the rollout, its ``Δp`` is the target)
+        -> ``E``."""
+        f_r, dp = future[..., FEATURES["f_r"]], future[..., FEATURES["dp"]]
+        if not self.fused:
+            return ((self.rollout(history, f_r) - dp) ** 2).mean(dim=(1, 2, 3, 4))
+        E, B, H, M, _ = future.shape
+        return self._fused(history, f_r, dp.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1))
+
+    def _check(self, history: torch.Tensor, future_f_r: torch.Tensor) -> None:
+        if history.shape[0] != self.size or future_f_r.shape[0] != self.size:
+            raise ValueError(f"SeedEnsemble: {self.size} members, history {tuple(history.shape)}, "
+                             f"future {tuple(future_f_r.shape)}")
+
+    def _fused(self, history: torch.Tensor, future_f_r: torch.Tensor, target: Optional[torch.Tensor]) -> torch.Tensor:
+        self._check(history, future_f_r)
+        E, B, _, M, _ = history.shape
         H = future_f_r.shape[2]
         future_f_r = future_f_r.to(history.dtype)
         prior = None
         if hasattr(self._templates[0], "prior"):
             prior = torch.stack([m.prior(history[e], future_f_r[e]) for e, m in enumerate(self._templates)])
             prior = prior.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1)  # E x H x 3M x B
-        preds = Rollout.apply(self.layout, history, future_f_r, prior, *self.weights)  # E x H x 3M x B
-        return preds.permute(0, 3, 1, 2).reshape(E, B, H, M, 3)
+        return Rollout.apply(self.layout, history, future_f_r, prior, target, *self.weights)
 
     def members(self) -> List[BlockDynamics]:
         """The ``E`` models with the current weights (the fused case copies them out of the

@@ -76,13 +76,16 @@ def _t(w: torch.Tensor) -> torch.Tensor:
 
 class Rollout(torch.autograd.Function):
     """``(layout, history E x B x L x M x 9, future_f_r E x B x H x M x 3, prior E x H x 3M x B
-    | None, *weights)`` -> ``E x H x 3M x B`` predictions (feature-major); gradients for the
-    weights only.  ``weights`` (stacked ``E x ...``): per encoder layer ``(W, b)``, per cell
-    ``(W_ih, W_hh, b_ih, b_hh)``, per decoder layer ``(W, b)``."""
+    | None, target E x H x 3M x B | None, *weights)`` -> the predictions ``E x H x 3M x B``
+    (feature-major) or, with a ``target``, each member's MSE against it (``E``: the loss and
+    its gradient without autograd's graph); gradients for the weights only.  ``weights``
+    (stacked ``E x ...``): per encoder layer ``(W, b)``, per cell ``(W_ih, W_hh, b_ih, b_hh)``,
+    per decoder layer ``(W, b)``."""
 
     @staticmethod
     def forward(ctx, layout: Layout, history: torch.Tensor, future_f_r: torch.Tensor,
-                prior: Optional[torch.Tensor], *weights: torch.Tensor) -> torch.Tensor:
+                prior: Optional[torch.Tensor], target: Optional[torch.Tensor],
+                *weights: torch.Tensor) -> torch.Tensor:
         E, B, L, M, _ = history.shape
         H = future_f_r.shape[2]
         T = L + H - 1
@@ -103,7 +106,8 @@ class Rollout(torch.autograd.Function):
         enc_hist = [x_hist]  # the input, then each layer's output
         for w, b in enc:
             enc_hist.append(torch.tanh(torch.baddbmm(b, w, enc_hist[-1])))
-        gx0 = torch.baddbmm(bias[0], w_ih[0], enc_hist[-1])  # the first cell's input part, history
+        # the first cell's input part of the history steps, time-major (slices contiguous)
+        gx0 = torch.baddbmm(bias[0], w_ih[0], enc_hist[-1]).view(E, -1, L, B).permute(2, 0, 1, 3).contiguous()
         # the fed-back blocks' first-layer input without their Δp̂: [0, held f_s, f_r]
         x_fed = c_fed = None
         if H > 1:
@@ -111,7 +115,7 @@ class Rollout(torch.autograd.Function):
             f_s = history[:, :, -1, :, _FS].permute(0, 2, 3, 1).unsqueeze(1).expand_as(f_r)
             x_fed = torch.cat([torch.zeros_like(f_r), f_s, f_r], dim=3)  # E x (H-1) x M x 9 x B
             x_fed = x_fed.reshape(E, H - 1, 9 * M, B).permute(0, 2, 1, 3).reshape(E, 9 * M, (H - 1) * B)
-            c_fed = torch.baddbmm(enc[0][1], enc[0][0], x_fed)
+            c_fed = torch.baddbmm(enc[0][1], enc[0][0], x_fed).view(E, -1, H - 1, B).permute(2, 0, 1, 3).contiguous()
 
         hs = [history.new_zeros(E, n, B) for _ in range(layers)]
         cs = [history.new_zeros(E, n, B) for _ in range(layers)] if lstm else []
@@ -126,7 +130,7 @@ class Rollout(torch.autograd.Function):
         for t in range(T):
             if t >= L:
                 j = t - L
-                a = torch.tanh(torch.baddbmm(c_fed[:, :, j * B:(j + 1) * B], w_dp, preds[-1]))
+                a = torch.tanh(torch.baddbmm(c_fed[j], w_dp, preds[-1]))
                 enc_fed[0].append(a)
                 for i in range(1, ne):
                     a = torch.tanh(torch.baddbmm(enc[i][1], enc[i][0], a))
@@ -135,7 +139,7 @@ class Rollout(torch.autograd.Function):
             for k in range(layers):
                 h_prev[k].append(hs[k])
                 if k == 0 and t < L:
-                    pre = torch.baddbmm(gx0[:, :, t * B:(t + 1) * B], w_hh[0], hs[0])
+                    pre = torch.baddbmm(gx0[t], w_hh[0], hs[0])
                 else:
                     if k > 0:
                         cell_in[k].append(inp)
@@ -167,7 +171,12 @@ class Rollout(torch.autograd.Function):
         ctx.dims = (E, B, L, M, H, n, layout)
         ctx.save_for_backward(*weights)
         ctx.lists = (enc_hist, x_fed, enc_fed, cell_in, h_prev, c_prev, acts, tanh_c, dec_io, preds)
-        return torch.stack(preds, dim=1)  # E x H x 3M x B
+        out = torch.stack(preds, dim=1)  # E x H x 3M x B
+        ctx.diff = None
+        if target is None:
+            return out
+        ctx.diff = out.sub_(target)
+        return ctx.diff.square().mean(dim=(1, 2, 3))
 
     @staticmethod
     def backward(ctx, grad_preds: torch.Tensor):
@@ -177,11 +186,15 @@ class Rollout(torch.autograd.Function):
         enc_hist, x_fed, enc_fed, cell_in, h_prev, c_prev, acts, tanh_c, dec_io, preds = ctx.lists
         ctx.lists = None
         T = L + H - 1
-        enc_w_t = [_t(weights[2 * i]) for i in range(ne)]
-        w_ih_t = [_t(weights[2 * ne + 4 * k]) for k in range(layers)]  # nn's own gate order
-        w_hh_t = [_t(weights[2 * ne + 4 * k + 1]) for k in range(layers)]
-        dec_w_t = [_t(weights[2 * ne + 4 * layers + 2 * i]) for i in range(nd)]
-        w_dp_t = _t(weights[0][:, :, _dp_cols(M)])  # E x 3M x D
+        if ctx.diff is not None:  # d mean(diff²) / d pred = 2 diff / N, per member
+            grad_preds = ctx.diff.mul_((2.0 / ctx.diff[0].numel()) * grad_preds.view(E, 1, 1, 1))
+            ctx.diff = None
+        # the transposed weights made contiguous once (products with them run every step)
+        enc_w_t = [_t(weights[2 * i]).contiguous() for i in range(ne)]
+        w_ih_t = [_t(weights[2 * ne + 4 * k]).contiguous() for k in range(layers)]  # nn's own gate order
+        w_hh_t = [_t(weights[2 * ne + 4 * k + 1]).contiguous() for k in range(layers)]
+        dec_w_t = [_t(weights[2 * ne + 4 * layers + 2 * i]).contiguous() for i in range(nd)]
+        w_dp_t = _t(weights[0][:, :, _dp_cols(M)]).contiguous()  # E x 3M x D
         grad_preds = grad_preds.contiguous()
 
         # per layer, all steps at once (T x E x rows x B), in nn.LSTM's (i, f, g, o) row order:
@@ -275,7 +288,7 @@ class Rollout(torch.autograd.Function):
         for i in range(nd):
             d_all = torch.cat(d_dec[i], dim=2)  # E x out x HB
             grads += [torch.bmm(d_all, _t(torch.cat(dec_io[i], dim=2))), d_all.sum(2)]
-        return (None, None, None, None, *grads)
+        return (None, None, None, None, None, *grads)
 
 
 def _linears(seq: nn.Module) -> List[nn.Linear]:

@@ -37,9 +37,8 @@ def multistep_loss(model: BlockDynamics, history: torch.Tensor, future: torch.Te
 
 def member_losses(ensemble: SeedEnsemble, history: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
     """Each member's :func:`multistep_loss` on its own batch: ``E x B x L x M x 9`` history,
-    ``E x B x H x M x 9`` future -> ``E``."""
-    pred = ensemble.rollout(history, future[..., FEATURES["f_r"]])
-    return ((pred - future[..., FEATURES["dp"]]) ** 2).mean(dim=(1, 2, 3, 4))
+    ``E x B x H x M x 9`` future -> ``E`` (:meth:`SeedEnsemble.losses`)."""
+    return ensemble.losses(history, future)
 
 
 class DynamicsModule(pl.LightningModule):
@@ -63,9 +62,10 @@ class DynamicsModule(pl.LightningModule):
         return name if self.model.size == 1 else f"seed{self.seeds[e]}/{name}"
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
-        # foreach: one multi-tensor update instead of a Python loop over the parameters; not
-        # fused=True, which does not bump the parameters' versions (the rollout's cached
-        # inference weights would go stale).  Adam is elementwise: stacked members stay independent.
+        # foreach: one multi-tensor update instead of a Python loop over the parameters.  Not
+        # fused=True: it does not bump the parameters' versions (the rollout's cached inference
+        # weights would go stale), and its vectorised tail rounds a stacked member's entries
+        # differently by their position, so the ensemble's grouping would change the files
         return torch.optim.Adam(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay, foreach=True)
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
