@@ -86,7 +86,10 @@ class SeedEnsemble(nn.Module):
         future_f_r = future_f_r.to(history.dtype)
         prior = None
         if hasattr(self._templates[0], "prior"):
-            prior = torch.stack([m.prior(history[e], future_f_r[e]) for e, m in enumerate(self._templates)])
+            # the prior has no parameters and the members share its buffers (the training
+            # statistics): one call for all members' batches
+            prior = self._templates[0].prior(history.reshape(E * B, *history.shape[2:]),
+                                             future_f_r.reshape(E * B, *future_f_r.shape[2:]))
             prior = prior.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1)  # E x H x 3M x B
         return Rollout.apply(self.layout, history, future_f_r, prior, target, *self.weights)
 

@@ -74,7 +74,7 @@ class DampingResidualLSTM(LSTMDynamics):
         self.dt.fill_(float(dt))
 
     def _phys(self, x: torch.Tensor, part: slice) -> torch.Tensor:
-        return x.to(torch.float64) * self.feature_std[part] + self.feature_mean[part]
+        return torch.addcmul(self.feature_mean[part], x.to(torch.float64), self.feature_std[part])
 
     def prior(self, history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
         """The damping-law part: ``B x L x M x 9`` history, ``K x H x M x 3`` future f_r
@@ -82,9 +82,9 @@ class DampingResidualLSTM(LSTMDynamics):
         if history.shape[1] < 2:
             raise ValueError("lstm_dl: identifying Ka needs at least 2 history blocks (preprocess.history_blocks)")
         dt = float(self.dt)
-        f_s = self._phys(history[..., _FS], _FS)
-        f_r = self._phys(history[..., _FR], _FR)
-        ka = identify_ka(self._phys(history[..., _DP], _DP), f_s, f_r, dt)  # B
+        phys = self._phys(history, slice(None))  # all features at once: one conversion
+        f_s, f_r = phys[..., _FS], phys[..., _FR]
+        ka = identify_ka(phys[..., _DP], f_s, f_r, dt)  # B
         k = ka.unsqueeze(1).expand(-1, 3)  # B x 3
         u_prev = k * (f_s[:, -1, -1] - f_r[:, -1, -1])  # B x 3
         dp = damping_law_dp(f_s[:, -1], u_prev, self._phys(future_f_r, _FR), k, dt)
