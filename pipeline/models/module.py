@@ -47,6 +47,7 @@ class DynamicsModule(pl.LightningModule):
     def __init__(self, model: SeedEnsemble, lr: float, weight_decay: float, max_horizon: int,
                  seeds: Optional[Sequence[int]] = None) -> None:
         super().__init__()
+        self.automatic_optimization = False
         self.model = model
         self.seeds = list(seeds) if seeds is not None else list(range(model.size))
         if len(self.seeds) != model.size:
@@ -72,11 +73,18 @@ class DynamicsModule(pl.LightningModule):
         history, future, _ = batch
         if history.dim() == 4:  # a single member's B x ... batch
             history, future = history.unsqueeze(0), future.unsqueeze(0)
+        # manual optimisation: the same zero_grad / backward / step as Lightning's automatic
+        # loop, without its closure and hook machinery (a third of a step at these sizes)
+        opt = self.optimizers()
+        opt.zero_grad()
         losses = member_losses(self.model, history, future[:, :, : self.horizon])
+        loss = losses.sum()
+        self.manual_backward(loss)
+        opt.step()
         # accumulated by hand: a per-step self.log costs ~1.7 ms, a third of a step
         self._train_sum += losses.detach() * history.shape[1]
         self._train_n += history.shape[1]
-        return losses.sum()
+        return loss.detach()
 
     def on_train_epoch_start(self) -> None:
         self._train_sum, self._train_n = torch.zeros(self.model.size), 0
