@@ -65,7 +65,9 @@ stages:
         - pipeline/data/trial.py
         - pipeline/data/collect.py
         - pipeline/data/exploration.py
+        - pipeline/data/tracking.py
         - pipeline/parallel.py
+        - pipeline/seeding.py
       params:
         - classes.${key}
         - sim
@@ -83,6 +85,7 @@ stages:
       - pipeline/config.py
       - pipeline/data
       - pipeline/evaluation/embedding.py
+      - pipeline/seeding.py
       - data/${preprocess.source}   # data/trials (collect) | data/recordings: -S preprocess.source=recordings
     params:
       - preprocess
@@ -129,9 +132,12 @@ stages:
       - stages/ranking.py
       - pipeline/evaluation/ranking.py
       - pipeline/control
+      - pipeline/mpc
       - pipeline/sim
       - pipeline/config.py
       - pipeline/data/trial.py
+      - pipeline/data/normalize.py
+      - pipeline/seeding.py
       - data/trials
     params:
       - evaluate.ranking
@@ -151,11 +157,11 @@ stages:
         - stages/evaluate.py
         - pipeline/evaluation/horizon.py
         - pipeline/evaluation/ranking.py
-        - pipeline/control/cost.py
-        - pipeline/control/mpc.py
+        - pipeline/mpc
         - pipeline/models
         - pipeline/data/datasets.py
-        - pipeline/data/normalise.py
+        - pipeline/data/normalize.py
+        - pipeline/seeding.py
         - data/blocks
         - data/ranking
         - models/${key}
@@ -180,10 +186,10 @@ stages:
       - stages/evaluate.py
       - pipeline/evaluation/horizon.py
       - pipeline/evaluation/ranking.py
-      - pipeline/control/cost.py
-      - pipeline/control/mpc.py
+      - pipeline/mpc
       - pipeline/data/datasets.py
-      - pipeline/data/normalise.py
+      - pipeline/data/normalize.py
+      - pipeline/seeding.py
       - data/blocks
       - data/ranking
     params:
@@ -206,10 +212,10 @@ stages:
       - pipeline/evaluation/horizon.py
       - pipeline/evaluation/ranking.py
       - pipeline/models/damping_law.py
-      - pipeline/control/cost.py
-      - pipeline/control/mpc.py
+      - pipeline/mpc
       - pipeline/data/datasets.py
-      - pipeline/data/normalise.py
+      - pipeline/data/normalize.py
+      - pipeline/seeding.py
       - data/blocks
       - data/ranking
     params:
@@ -232,6 +238,7 @@ stages:
       deps:
         - stages/mpc.py
         - pipeline/control
+        - pipeline/mpc
         - pipeline/sim
         - pipeline/models
         - pipeline/evaluation/closed_loop.py
@@ -239,8 +246,10 @@ stages:
         - pipeline/evaluation/animation.py
         - pipeline/config.py
         - pipeline/data/blocks.py
-        - pipeline/data/normalise.py
+        - pipeline/data/normalize.py
         - pipeline/data/collect.py
+        - pipeline/data/tracking.py
+        - pipeline/seeding.py
         - data/blocks/stats.json
         - models/${key}
       params:
@@ -262,12 +271,15 @@ stages:
     deps:
       - stages/mpc.py
       - pipeline/control
+      - pipeline/mpc
       - pipeline/sim
       - pipeline/evaluation/closed_loop.py
       - pipeline/evaluation/sawing.py
       - pipeline/evaluation/animation.py
       - pipeline/config.py
       - pipeline/data/collect.py
+      - pipeline/data/tracking.py
+      - pipeline/seeding.py
       - pipeline/data/trial.py
     params:
       - mpc
@@ -286,10 +298,13 @@ stages:
     deps:
       - stages/mpc.py
       - pipeline/control/damping.py
+      - pipeline/mpc/cost.py
       - pipeline/sim
       - pipeline/evaluation/closed_loop.py
       - pipeline/config.py
       - pipeline/data/collect.py
+      - pipeline/data/tracking.py
+      - pipeline/seeding.py
     params:
       - mpc.push
       - mpc.ka
@@ -313,6 +328,7 @@ stages:
     deps:
       - stages/mpc.py
       - pipeline/control
+      - pipeline/mpc
       - pipeline/sim
       - pipeline/models/damping_law.py
       - pipeline/models/rollout.py
@@ -320,8 +336,10 @@ stages:
       - pipeline/evaluation/sawing.py
       - pipeline/config.py
       - pipeline/data/blocks.py
-      - pipeline/data/normalise.py
+      - pipeline/data/normalize.py
       - pipeline/data/collect.py
+      - pipeline/data/tracking.py
+      - pipeline/seeding.py
       - data/blocks/stats.json
     params:
       - mpc

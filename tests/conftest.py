@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from pipeline.data.blocks import block_features
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 from pipeline.data.trial import Trial, save_trial
 
 DEFAULT_CLASSES = {"banana": "seen", "cake": "seen", "cheese": "unseen"}

@@ -10,7 +10,7 @@ from typing import Optional, Tuple
 import numpy as np
 import torch
 
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 from pipeline.models.base import BlockDynamics
 
 DT = 0.005

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from pipeline.config import PROJECT_ROOT, load_params
-from pipeline.control.cost import cutting_cost
-from pipeline.data.normalise import Normalizer
+from pipeline.mpc.cost import cutting_cost
+from pipeline.data.normalize import Normalizer
 from pipeline.evaluation.closed_loop import (
     METRIC_KEYS, TRAJECTORY_COLUMNS, TrialResult, plan_trials, realised_cost, run_closed_loop,
     run_mpc_stage, saw_amplitude_mm, summarize, write_trajectories,

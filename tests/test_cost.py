@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from pipeline.config import CostConfig
-from pipeline.control.cost import absolute_positions, cost_terms, cutting_cost
+from pipeline.mpc.cost import absolute_positions, cost_terms, cutting_cost
 from pipeline.data.blocks import block_features
 
 

@@ -11,7 +11,7 @@ import torch
 
 from conftest import make_blocks_dir
 from pipeline.config import PROJECT_ROOT, load_params
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 from pipeline.evaluation import horizon as ev
 from pipeline.models import build_model, rollout, save_model
 

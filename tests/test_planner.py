@@ -8,11 +8,11 @@ import torch
 
 from mpc_doubles import FreeSpaceDynamics, PointKnifeEnv, identity_normalizer
 from pipeline.config import PROJECT_ROOT, load_params
-from pipeline.control.cost import cutting_cost
-from pipeline.control.mpc import ModelScorer, build_controller
-from pipeline.control.planner import CemPlanner, MppiPlanner, Planner, make_planner
+from pipeline.mpc.cost import cutting_cost
+from pipeline.mpc.controller import ModelScorer, build_controller
+from pipeline.mpc.planner import CemPlanner, MppiPlanner, Planner, make_planner
 from pipeline.data.blocks import block_features
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 from pipeline.models.lstm import LSTMDynamics
 
 

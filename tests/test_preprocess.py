@@ -9,7 +9,7 @@ import pytest
 from pipeline.bench.preprocess import synthetic_trial
 from pipeline.config import PROJECT_ROOT, load_params
 from pipeline.data.blocks import block_features
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 from pipeline.data.preprocess import (PreprocessError, load_split, load_trial_blocks, preprocess,
                                       trials_dir_for)
 from pipeline.data.trial import save_trial

@@ -13,7 +13,7 @@ import torch
 
 from pipeline.config import PROJECT_ROOT, load_params
 from pipeline.data.datasets import BlockWindows
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 from pipeline.data.preprocess import preprocess
 from pipeline.data.trial import Trial, save_trial
 from pipeline.evaluation import horizon as ev

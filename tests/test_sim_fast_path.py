@@ -11,7 +11,7 @@ from pipeline.config import PROJECT_ROOT, load_params
 from pipeline.sim.env import CuttingEnv
 from pipeline.sim.robot import DLS_DAMPING, JACOBIAN_REFRESH, ORIENTATION_GAIN, orientation_error
 from pipeline.sim.knife import CUTTING_ORIENTATION
-from pipeline.sim.tracking import run_tracking_trial
+from pipeline.data.tracking import run_tracking_trial
 
 
 def _reference_joint_velocities(robot, q, u, orientation):

@@ -6,7 +6,7 @@ import pytest
 from pipeline.config import PROJECT_ROOT, load_params
 from pipeline.control.damping import damping_command
 from pipeline.sim.env import CuttingEnv
-from pipeline.sim.tracking import run_tracking_trial, sample_size
+from pipeline.data.tracking import run_tracking_trial, sample_size
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ is a random ``L x M x 9`` block sequence.  ``torch.set_num_threads(1)``.
 The peer is ``pytorch_mppi.MPPI`` with the same model and the same cost: its dynamics
 callback advances every sample by one block (the model step of the shared rollout: the
 history's recurrent state encoded once and broadcast, the predicted ``Δp`` fed back, the
-sensed force held), its running cost is :func:`pipeline.control.cost.cutting_cost` on that
+sensed force held), its running cost is :func:`pipeline.mpc.cost.cutting_cost` on that
 block.  Before timing, the peer's predicted positions are checked against ours for the
 same candidates (``peer_max_abs_diff_m``).  Ours runs the rollout's no-grad fast path (the
 same function, regrouped: :mod:`pipeline.models.rollout`); the peer calls the model's
@@ -31,11 +31,11 @@ import numpy as np
 import torch
 
 from pipeline.config import PROJECT_ROOT, Params, load_params
-from pipeline.control.cost import absolute_positions, cutting_cost
-from pipeline.control.mpc import ModelScorer
-from pipeline.control.planner import make_planner
+from pipeline.mpc.cost import absolute_positions, cutting_cost
+from pipeline.mpc.controller import ModelScorer
+from pipeline.mpc.planner import make_planner
 from pipeline.data.blocks import FEATURES
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 from pipeline.models.registry import build_model
 from pipeline.models.rollout import rollout
 

@@ -30,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> Dict[str, Any]:
     from pipeline.sim.env import CuttingEnv
-    from pipeline.sim.tracking import run_tracking_trial
+    from pipeline.data.tracking import run_tracking_trial
 
     params = load_params(PROJECT_ROOT, overrides=getattr(args, "set", []))
     name = getattr(args, "object", "cucumber")

@@ -15,7 +15,6 @@ depend on any other class and two runs give identical arrays.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional
@@ -28,14 +27,9 @@ from pipeline.config import GainSet, Params, to_dict
 from pipeline.data.exploration import STYLES, exploration_count, trial_ka
 from pipeline.data.trial import save_trial
 from pipeline.parallel import map_ordered
+from pipeline.seeding import stable_seed
 
 GAIN_SOURCES = ("object", "class", "general")
-
-
-def stable_seed(*parts: object) -> int:
-    """A 31-bit seed from its parts, identical across processes and Python versions."""
-    digest = hashlib.sha256(":".join(str(p) for p in parts).encode()).hexdigest()
-    return int(digest[:8], 16) & 0x7FFFFFFF
 
 
 @dataclass
@@ -140,7 +134,7 @@ class _RunTrial:
     def __call__(self, spec: TrialSpec):
         from pipeline.data.exploration import run_exploration_trial
         from pipeline.sim.env import CuttingEnv  # pybullet only where trials are run
-        from pipeline.sim.tracking import run_tracking_trial, sample_size
+        from pipeline.data.tracking import run_tracking_trial, sample_size
 
         params, class_name = self.params, self.class_name
         cls = params.classes[class_name]

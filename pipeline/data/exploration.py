@@ -108,7 +108,7 @@ def run_exploration_trial(
     set-point stiffness on X), ``outcome``, ``time_to_board_s`` and the summary figures.
     """
     from pipeline.sim.env import CuttingEnv
-    from pipeline.sim.tracking import run_reference_loop, trial_summary
+    from pipeline.data.tracking import run_reference_loop, trial_summary
 
     cls = params.classes[class_name]
     M = params.preprocess.block_size

@@ -40,8 +40,8 @@ import numpy as np
 from pipeline.atomic import atomic_write_json, atomic_write_npz
 from pipeline.config import Params
 from pipeline.data.blocks import block_features
-from pipeline.data.collect import stable_seed
-from pipeline.data.normalise import Normalizer
+from pipeline.seeding import stable_seed
+from pipeline.data.normalize import Normalizer
 from pipeline.data.trial import Trial, TrialFormatError, load_trial, trial_paths
 
 log = logging.getLogger(__name__)

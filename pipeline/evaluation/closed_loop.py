@@ -3,7 +3,7 @@ controller baseline and the simulator-scored oracle, on the same trials; their m
 
 Trials: ``mpc.trials_per_class`` per class of ``params.classes`` (or a given subset).  A
 trial's object size and seeds come from ``mpc.seed``, the class name and the trial index
-only (:func:`pipeline.data.collect.stable_seed`), so every controller meets the same
+only (:func:`pipeline.seeding.stable_seed`), so every controller meets the same
 objects and a trial's result does not depend on which worker ran it.  The knife starts
 ``sim.start_clearance`` above the object; the env reports success (board reached), the
 torque limit and non-finite states; ``mpc.timeout_s`` of simulated time is a timeout.
@@ -51,9 +51,9 @@ from tqdm import tqdm
 
 from pipeline.atomic import atomic_write_json, atomic_write_text
 from pipeline.config import Params
-from pipeline.control.cost import cutting_cost
+from pipeline.mpc.cost import cutting_cost
 from pipeline.control.damping import damping_command, reference_force
-from pipeline.data.collect import stable_seed
+from pipeline.seeding import stable_seed
 from pipeline.evaluation import sawing
 from pipeline.evaluation.animation import write_trial_gifs
 
@@ -114,7 +114,7 @@ class TrialResult:
 def plan_trials(params: Params, classes: Optional[Sequence[str]] = None,
                 trials_per_class: Optional[int] = None) -> List[TrialSpec]:
     """The closed-loop trials, in a fixed order (class order of params, then index)."""
-    from pipeline.sim.tracking import sample_size  # pybullet only where trials are run
+    from pipeline.data.tracking import sample_size  # pybullet only where trials are run
 
     names = list(params.classes) if classes is None else list(classes)
     unknown = [c for c in names if c not in params.classes]
@@ -188,7 +188,7 @@ class PushController:
 
 
 def _load_normalizer(stats_path: Optional[Path]):
-    from pipeline.data.normalise import Normalizer
+    from pipeline.data.normalize import Normalizer
 
     stats = Path(stats_path) if stats_path is not None else DEFAULT_STATS
     if not stats.exists():
@@ -299,7 +299,7 @@ class TrialRunner:
         )
 
     def _mpc(self, spec: TrialSpec) -> TrialResult:
-        from pipeline.control.mpc import build_controller
+        from pipeline.mpc.controller import build_controller
 
         params, env = self.params, self.env
         n_max = int(round(params.mpc.timeout_s * params.sim.control_hz))
@@ -342,7 +342,7 @@ class TrialRunner:
                             float(obs.t) if outcome == "success" else None, [])
 
     def _tracking(self, spec: TrialSpec) -> TrialResult:
-        from pipeline.sim.tracking import run_tracking_trial
+        from pipeline.data.tracking import run_tracking_trial
 
         params = self.params
         gains = params.collect.general_gains

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from pipeline.config import EmbeddingConfig
 from pipeline.data.blocks import FEATURES
-from pipeline.data.collect import stable_seed
+from pipeline.seeding import stable_seed
 
 log = logging.getLogger(__name__)
 

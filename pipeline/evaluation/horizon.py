@@ -19,7 +19,7 @@ controller's feedback scores well on tracking and badly on exploration windows.
 Error definition (``horizon_error: per block`` in every metrics file):
 
 * The error is computed on the *relative displacements* of the blocks (the model's target),
-  denormalised with the training :class:`~pipeline.data.normalise.Normalizer` and expressed
+  denormalised with the training :class:`~pipeline.data.normalize.Normalizer` and expressed
   in mm^2.
 * ``MSE(h)`` is **per block**, not cumulative: the mean over windows and the M x 3 entries of
   the h-th predicted block of a recursive rollout of ``max_horizon`` blocks.  All horizons use
@@ -52,7 +52,7 @@ from pipeline.atomic import atomic_write_text
 from pipeline.config import Params
 from pipeline.data.blocks import FEATURES
 from pipeline.data.datasets import BlocksFormatError, BlockWindows, load_blocks_file
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 from pipeline.models.damping_law import DampingLawPredictor
 from pipeline.models.io import list_seeds, load_model
 from pipeline.models.rollout import rollout  # the one multi-step prediction

@@ -10,15 +10,15 @@ This metric asks exactly that, at decision states of the **test exploration tria
    uniform in ``[L, blocks - 1]``).  The simulator is brought to the state by replaying the
    trial's recorded commands from ``reset`` with the trial's seed and size (the replay is
    checked against the recorded positions).  At the state the planner's own candidate
-   sampling (:meth:`pipeline.control.planner.Planner.uniform`, ``mpc.n_candidates`` x
+   sampling (:meth:`pipeline.mpc.planner.Planner.uniform`, ``mpc.n_candidates`` x
    ``mpc.horizon``, seeded per state) draws the candidates, and the oracle's scoring
-   (:class:`pipeline.control.mpc.MpcController`'s simulator score with
-   :func:`pipeline.control.planner.score_in_simulator`: each candidate simulated for H blocks
+   (:class:`pipeline.mpc.controller.MpcController`'s simulator score with
+   :func:`pipeline.mpc.planner.score_in_simulator`: each candidate simulated for H blocks
    from ``env.save_state()``, the realised positions priced by
-   :func:`pipeline.control.cost.cutting_cost`) gives the true costs.  Saved with the MPC's
+   :func:`pipeline.mpc.cost.cutting_cost`) gives the true costs.  Saved with the MPC's
    online history (:meth:`MpcController.history`) in ``data/ranking/states.npz``.
 2. *Score* (:func:`ranking_spearman`, in the evaluate stage): the model prices the same
-   candidates from the same history as the MPC does (:class:`pipeline.control.mpc.ModelScorer`:
+   candidates from the same history as the MPC does (:class:`pipeline.mpc.controller.ModelScorer`:
    rollout + the same cost); the Spearman rank correlation of its ``K`` costs with the
    simulator's, per state, averaged over the states of each role (``total``: all states).
    A candidate that made the simulated trial fail (torque stop) costs ``inf`` and ranks last.
@@ -43,11 +43,11 @@ import torch
 
 from pipeline.atomic import atomic_write_npz
 from pipeline.config import Params
-from pipeline.control.cost import absolute_positions, cutting_cost
-from pipeline.control.mpc import ModelScorer, MpcController
-from pipeline.control.planner import make_planner
-from pipeline.data.collect import stable_seed
-from pipeline.data.normalise import Normalizer
+from pipeline.mpc.cost import absolute_positions, cutting_cost
+from pipeline.mpc.controller import ModelScorer, MpcController
+from pipeline.mpc.planner import make_planner
+from pipeline.seeding import stable_seed
+from pipeline.data.normalize import Normalizer
 from pipeline.data.trial import Trial, load_trial, trial_paths
 
 log = logging.getLogger(__name__)

@@ -16,7 +16,7 @@ of the previous block up to step ``m - 1`` of this block:
     Δp_h[m] = dt * (u_{h-1}[M-1] + Σ_{j<m} u_h[j]),   u_h[j] = Ka (f_s_held[j] - f_r_h[j])
 
 with ``u_{-1}[M-1]`` the last history step's command (its measured ``f_s`` and applied
-``f_r``).  Computed in physical units (the :class:`~pipeline.data.normalise.Normalizer`
+``f_r``).  Computed in physical units (the :class:`~pipeline.data.normalize.Normalizer`
 undone and re-applied) and returned normalised, like the learned models.  It knows nothing of
 the material: it is the baseline a learned model must beat, and the model of the
 damping-law MPC.
@@ -29,7 +29,7 @@ from typing import Sequence, Union
 import torch
 
 from pipeline.data.blocks import FEATURES
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 
 _DP, _FS, _FR = FEATURES["dp"], FEATURES["f_s"], FEATURES["f_r"]
 

@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from pipeline.data.blocks import FEATURES
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 from pipeline.models.damping_law import damping_law_dp
 from pipeline.models.lstm import LSTMDynamics
 

@@ -47,7 +47,7 @@ from tqdm import tqdm
 from pipeline.atomic import atomic_write_text
 from pipeline.config import Params, to_dict
 from pipeline.data.datasets import BlockWindows, window_loader
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 from pipeline.models.early_stopping import early_stopping_callbacks
 from pipeline.models.curriculum import Curriculum, phases_for
 from pipeline.models.io import save_model

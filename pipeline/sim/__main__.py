@@ -4,7 +4,7 @@
 ``trial`` runs one tracking trial with the class's gains on a sampled object and prints one
 JSON object (outcome, time to the board, peak force, mean descent, max torque ratio, ...).
 ``replay`` drives the simulated knife with a real recording's f_r(t) and Ka
-(pipeline/sim/replay.py) and prints one JSON object ``{real, sim, rmse_p_z_mm, rmse_f_z_n}``.
+(pipeline/data/replay.py) and prints one JSON object ``{real, sim, rmse_p_z_mm, rmse_f_z_n}``.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _replay(args: argparse.Namespace, params) -> int:
     from pipeline.data.trial import TrialFormatError, load_trial
-    from pipeline.sim import replay
+    from pipeline.data import replay
 
     if args.plot and not args.plot.lower().endswith(".png"):
         print(f"error: --plot {args.plot}: the file must end in .png", file=sys.stderr)
@@ -90,7 +90,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     # Imported here so a bad command line fails fast, before pybullet starts.
     from pipeline.sim.env import CuttingEnv
     from pipeline.sim.objects import sample_size
-    from pipeline.sim.tracking import run_tracking_trial
+    from pipeline.data.tracking import run_tracking_trial
 
     cls = params.classes[args.object]
     size = sample_size(cls, np.random.default_rng(args.seed))

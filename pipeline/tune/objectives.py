@@ -12,7 +12,7 @@ space's budget + the trial's values, as ``dotted.key=value`` overrides through
   ``models/<name>`` on the *seen* classes only; the value is the mean over closed-loop
   trials of the time to cut, a failed trial counting ``mpc.timeout_s x failure_penalty``.
   The MPC's own cost is never the objective (it is what is being tuned).
-* ``calibrate``: :func:`pipeline.sim.replay.run_replay` of every recording of the class
+* ``calibrate``: :func:`pipeline.data.replay.run_replay` of every recording of the class
   (``data/recordings/<object>/*.npz``, imported with ``python -m pipeline.recordings
   import``) with the trial's material constants; the value is the mean over recordings of
   the replay error over time, ``rmse_f_z / peak real f_z + rmse_p_z / real Z travel``.
@@ -155,7 +155,7 @@ def make_calibrate_objective(space: Space, root: Path, base: Params, base_overri
     """Mean replay error of the class's recordings with the trial's material constants (minimise)."""
     from pipeline.data.trial import load_trial
     from pipeline.sim.env import CuttingEnv
-    from pipeline.sim.replay import compare, run_replay
+    from pipeline.data.replay import compare, run_replay
 
     obj = space.model
     recordings = [(str(f), load_trial(f)) for f in recordings_for(root, obj, base)]

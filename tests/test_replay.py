@@ -7,7 +7,7 @@ import pytest
 
 from pipeline.config import PROJECT_ROOT, load_params
 from pipeline.sim.__main__ import main
-from pipeline.sim.replay import compare, run_replay
+from pipeline.data.replay import compare, run_replay
 
 from conftest import write_recording
 

@@ -5,7 +5,7 @@ of the last ``L`` measured blocks with the shared block transform
 (:func:`pipeline.data.blocks.block_features` on the measured ``p``, ``f_s`` and the applied
 ``f_r``), normalises it with the training statistics, and lets the planner score ``K``
 candidate reference-force sequences (``K x H x 2``, Y and Z) in one batch through the
-shared :func:`pipeline.models.rollout.rollout` and :func:`pipeline.control.cost.cutting_cost`.
+shared :func:`pipeline.models.rollout.rollout` and :func:`pipeline.mpc.cost.cutting_cost`.
 The first block of the best plan is applied at the control rate through the damping law
 ``u = Ka (f_s - f_r)`` (:func:`pipeline.control.damping.damping_command`).
 
@@ -31,11 +31,11 @@ import numpy as np
 import torch
 
 from pipeline.config import Params
-from pipeline.control.cost import absolute_positions, cutting_cost
+from pipeline.mpc.cost import absolute_positions, cutting_cost
 from pipeline.control.damping import damping_command, reference_force
-from pipeline.control.planner import Plan, Planner, make_planner, score_in_simulator
+from pipeline.mpc.planner import Plan, Planner, make_planner, score_in_simulator
 from pipeline.data.blocks import FEATURES, block_features
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 from pipeline.models.base import BlockDynamics
 from pipeline.models.rollout import rollout
 

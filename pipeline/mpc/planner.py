@@ -4,8 +4,8 @@ MPPI, and the simulator-scored oracle.
 A plan is ``H x 2``: the reference force ``f_r`` on Y and Z for each of the next ``H``
 blocks (constant within a block).  Every planner draws candidates ``K x H x 2`` and
 scores them all in ONE call of a score function ``K x H x 2 -> K`` (the learned model's
-batched rollout + :func:`pipeline.control.cost.cutting_cost`, see
-:mod:`pipeline.control.mpc`); there is no Python loop over candidates, except in the
+batched rollout + :func:`pipeline.mpc.cost.cutting_cost`, see
+:mod:`pipeline.mpc.controller`); there is no Python loop over candidates, except in the
 oracle, whose score runs each candidate in the simulator.
 
 Candidates (documented in ``docs/mpc.md``):
