@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import PROJECT_ROOT, load_params
-from pipeline.data.preprocess import SplitData
+from pipeline.data.datasets import SplitData
 from pipeline.evaluation.embedding import D1, D2, EmbeddingError, embed_d1_d2, select_trials, sequences
 
 

@@ -2,16 +2,18 @@
 
 import json
 import logging
+import runpy
+import sys
 
 import numpy as np
 import pytest
 
 from pipeline.bench.preprocess import synthetic_trial
-from pipeline.config import PROJECT_ROOT, load_params
+from pipeline.config import PROJECT_ROOT, load_params, write_profiled_params
 from pipeline.data.blocks import block_features
 from pipeline.data.normalize import Normalizer
-from pipeline.data.preprocess import (PreprocessError, load_split, load_trial_blocks, preprocess,
-                                      trials_dir_for)
+from pipeline.data.datasets import load_split
+from pipeline.data.preprocess import PreprocessError, load_trial_blocks, preprocess, trials_dir_for
 from pipeline.data.trial import save_trial
 
 
@@ -199,3 +201,38 @@ def test_sim_trial_without_split_is_an_error(params, tmp_path):
     _write(tmp_path / "trials", [tr])
     with pytest.raises(PreprocessError, match="nosplit.npz.*'split'"):
         preprocess(params, tmp_path / "trials", tmp_path / "blocks")
+
+
+def _run_stage(root, monkeypatch) -> int:
+    """``python stages/preprocess.py`` in ``root`` (in this process); its exit code."""
+    monkeypatch.chdir(root)
+    monkeypatch.setattr(sys, "argv", ["stages/preprocess.py"])
+    try:
+        runpy.run_path(str(PROJECT_ROOT / "stages" / "preprocess.py"), run_name="__main__")
+    except SystemExit as exc:
+        return exc.code
+    return 0
+
+
+def test_stage_failing_embedding_leaves_no_new_output(tmp_path, monkeypatch, capsys):
+    """The stage makes the embedding before data/blocks is replaced: one class only (the
+    t-SNE's silhouette needs two) fails it, and neither new blocks nor a plot are left."""
+    write_profiled_params(PROJECT_ROOT, ["test"], tmp_path / "params.yaml")
+    one_class = [t for t in _standard_trials() if t.object_class == "apple"]
+    one_class.append(synthetic_trial("a9", "apple", 400, 9, split="test"))
+    _write(tmp_path / "data" / "trials", one_class)
+    old = tmp_path / "data" / "blocks"
+    old.mkdir()
+    (old / "previous.txt").write_text("old output")
+    assert _run_stage(tmp_path, monkeypatch) == 2
+    assert "two classes" in capsys.readouterr().err
+    assert [p.name for p in old.iterdir()] == ["previous.txt"]
+    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == ["blocks", "trials"]  # no temporaries
+    assert not (tmp_path / "plots").exists() and not (tmp_path / "metrics").exists()
+    # with two classes the same stage writes the blocks, the plot and the metric
+    _write(tmp_path / "data" / "trials", [synthetic_trial("b0", "bread", 400, 4, split="train", stiffness=900.0),
+                                          synthetic_trial("b1", "bread", 400, 5, split="test")])
+    assert _run_stage(tmp_path, monkeypatch) == 0
+    assert sorted(p.name for p in old.iterdir()) == ["meta.json", "stats.json", "test.npz", "train.npz", "val.npz"]
+    assert (tmp_path / "plots" / "embedding.png").exists()
+    assert json.loads((tmp_path / "metrics" / "embedding.json").read_text())["classes"] == 2

@@ -8,6 +8,7 @@ is gathered with one fancy index, so a DataLoader with a batch sampler (and
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, Iterator, List, Optional, Sequence, Tuple
 
@@ -15,11 +16,12 @@ import numpy as np
 import torch
 from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, SequentialSampler
 
+from pipeline.atomic import atomic_write_npz
 from pipeline.data.blocks import N_FEATURES
 
 REQUIRED_KEYS = ("blocks", "trial_start", "trial_class")
-# per-trial arrays of newer files; absent ones get their defaults (tracking, unknown Ka)
-OPTIONAL_KEYS = ("trial_regime", "trial_ka", "trial_role")
+# every array of a split file, in the order preprocess writes them
+SPLIT_ARRAYS = ("blocks", "trial_start", "trial_id", "trial_class", "trial_role", "trial_regime", "trial_ka")
 REGIMES = ("tracking", "exploration")
 
 Window = Tuple[torch.Tensor, torch.Tensor, torch.Tensor]
@@ -29,32 +31,68 @@ class BlocksFormatError(ValueError):
     """A blocks file is missing or malformed; the message names the file."""
 
 
-def load_blocks_file(path: Path | str, keys: Sequence[str] = REQUIRED_KEYS,
-                     optional: Sequence[str] = ()) -> Dict[str, np.ndarray]:
-    """Read and check a ``data/blocks/<split>.npz`` written by ``preprocess``.
+@dataclass
+class SplitData:
+    """The concatenated, normalised blocks of one split (the ``<split>.npz`` arrays).
 
-    The one check of the split format (existence, readability, the ``keys`` arrays,
-    ``blocks (NB, M, 9)``, ``trial_start`` offsets consistent with the trials); raises
-    :class:`BlocksFormatError` naming the file.  ``trial_start`` is returned as int64.
-    ``optional`` arrays are read when present; ``trial_regime`` defaults to ``tracking`` and
-    ``trial_ka`` to NaN (files written before the exploration regime).
+    ``trial_id`` and ``trial_role`` are ``None`` when a file lacks them; ``trial_regime``
+    defaults to ``tracking`` and ``trial_ka`` to NaN (files written before the exploration
+    regime)."""
+
+    blocks: np.ndarray  # NB x M x 9 float32
+    trial_start: np.ndarray  # (NT+1,) int64
+    trial_class: np.ndarray  # (NT,) str
+    trial_id: Optional[np.ndarray] = None  # (NT,) str
+    trial_role: Optional[np.ndarray] = None  # (NT,) str: seen | unseen
+    trial_regime: Optional[np.ndarray] = None  # (NT,) str: tracking | exploration (default tracking)
+    trial_ka: Optional[np.ndarray] = None  # (NT, 3) float64, NaN if unknown (the default)
+
+    def __post_init__(self) -> None:
+        n = len(self.trial_class)
+        if self.trial_regime is None:
+            self.trial_regime = np.array(["tracking"] * n, dtype=str)
+        if self.trial_ka is None:
+            self.trial_ka = np.full((n, 3), np.nan)
+
+    @property
+    def n_trials(self) -> int:
+        return int(self.trial_class.shape[0])
+
+    def trial_blocks(self, i: int) -> np.ndarray:
+        """Blocks of trial ``i``: ``NB_i x M x 9``."""
+        return self.blocks[self.trial_start[i]:self.trial_start[i + 1]]
+
+
+def save_split(data: SplitData, path: Path | str) -> Path:
+    """Write a split atomically (every array of :data:`SPLIT_ARRAYS`)."""
+    return atomic_write_npz(path, {k: getattr(data, k) for k in SPLIT_ARRAYS})
+
+
+def load_split(path: Path | str, required: Sequence[str] = REQUIRED_KEYS) -> SplitData:
+    """Read and check a ``data/blocks/<split>.npz`` written by :func:`save_split`: the one
+    reader of the split files.
+
+    Checks existence, readability, the ``required`` arrays (always ``blocks``,
+    ``trial_start``, ``trial_class``), ``blocks (NB, M, 9)``, ``trial_start`` offsets
+    consistent with the trials, ``trial_regime`` / ``trial_ka`` shapes; raises
+    :class:`BlocksFormatError` naming the file.  ``trial_start`` is returned as int64, the
+    per-trial labels as ``str`` arrays.
     """
     path = Path(path)
     if not path.exists():
         raise BlocksFormatError(f"{path}: no blocks file (run the preprocess stage)")
-    keys = tuple(dict.fromkeys((*REQUIRED_KEYS, *keys)))
+    required = tuple(dict.fromkeys((*REQUIRED_KEYS, *required)))
     try:
         with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in keys if k not in z.files]
+            missing = [k for k in required if k not in z.files]
             if missing:
                 raise BlocksFormatError(f"{path}: missing {', '.join(missing)}")
-            arrays = {k: np.array(z[k]) for k in keys}
-            arrays.update({k: np.array(z[k]) for k in optional if k in z.files and k not in arrays})
+            arrays = {k: np.array(z[k]) for k in SPLIT_ARRAYS if k in z.files}
     except BlocksFormatError:
         raise
     except Exception as exc:  # zip / npz errors
         raise BlocksFormatError(f"{path}: not a readable blocks file ({exc})") from exc
-    blocks, trial_class = arrays["blocks"], arrays["trial_class"]
+    blocks, trial_class = arrays["blocks"], arrays["trial_class"].astype(str)
     trial_start = arrays["trial_start"] = arrays["trial_start"].astype(np.int64)
     if blocks.ndim != 3 or blocks.shape[-1] != N_FEATURES:
         raise BlocksFormatError(f"{path}: blocks must be (NB, M, 9), got {blocks.shape}")
@@ -65,18 +103,19 @@ def load_blocks_file(path: Path | str, keys: Sequence[str] = REQUIRED_KEYS,
             f"entry than trial_class ({len(trial_class)})"
         )
     n = len(trial_class)
-    if "trial_regime" in optional:
-        regime = arrays.setdefault("trial_regime", np.array(["tracking"] * n)).astype(str)
-        bad = sorted(set(regime.tolist()) - set(REGIMES))
-        if regime.shape != (n,) or bad:
-            raise BlocksFormatError(f"{path}: trial_regime must be ({n},) of {REGIMES}, got {regime.shape} {bad}")
-        arrays["trial_regime"] = regime
-    if "trial_ka" in optional:
-        ka = arrays.setdefault("trial_ka", np.full((n, 3), np.nan)).astype(np.float64)
-        if ka.shape != (n, 3):
-            raise BlocksFormatError(f"{path}: trial_ka must be ({n}, 3), got {ka.shape}")
-        arrays["trial_ka"] = ka
-    return arrays
+    for k in ("trial_class", "trial_id", "trial_role", "trial_regime"):
+        if k in arrays:
+            arrays[k] = arrays[k].astype(str)
+            if arrays[k].shape != (n,):
+                raise BlocksFormatError(f"{path}: {k} must be ({n},), got {arrays[k].shape}")
+    bad = sorted(set(arrays.get("trial_regime", np.array([], str)).tolist()) - set(REGIMES))
+    if bad:
+        raise BlocksFormatError(f"{path}: trial_regime must be among {REGIMES}, got {bad}")
+    if "trial_ka" in arrays:
+        arrays["trial_ka"] = arrays["trial_ka"].astype(np.float64)
+        if arrays["trial_ka"].shape != (n, 3):
+            raise BlocksFormatError(f"{path}: trial_ka must be ({n}, 3), got {arrays['trial_ka'].shape}")
+    return SplitData(**arrays)
 
 
 def window_starts(trial_start: np.ndarray, length: int) -> Tuple[np.ndarray, np.ndarray]:
@@ -109,7 +148,8 @@ class BlockWindows(Dataset):
         regimes: keep only the windows of trials of these regimes (``tracking``,
             ``exploration``; default all).
 
-    Per window: ``regime`` (NW,) str, ``ka`` (NW x 3) the trial's Ka (NaN if unknown),
+    Per window: ``regime`` (NW,) str, ``role`` (NW,) str (None if the file has no
+    ``trial_role``), ``ka`` (NW x 3) the trial's Ka (NaN if unknown),
     ``trial`` (NW,) the trial index in the file.
     """
 
@@ -127,8 +167,8 @@ class BlockWindows(Dataset):
             raise ValueError(f"BlockWindows: history and horizon must be >= 1, got {history}, {horizon}")
         if max_samples < 0:
             raise ValueError(f"BlockWindows: max_samples must be >= 0, got {max_samples}")
-        arrays = load_blocks_file(path, optional=("trial_regime", "trial_ka"))
-        blocks, trial_start, trial_class = arrays["blocks"], arrays["trial_start"], arrays["trial_class"]
+        data = load_split(path)
+        blocks, trial_start, trial_class = data.blocks, data.trial_start, data.trial_class
         if regimes is not None and not set(regimes) <= set(REGIMES):
             raise ValueError(f"BlockWindows: regimes must be among {REGIMES}, got {list(regimes)}")
         self.path = path
@@ -141,7 +181,7 @@ class BlockWindows(Dataset):
             raise BlocksFormatError(f"{path}: classes {unknown} not in the given class list {self.classes}")
         starts, trial = window_starts(trial_start, history + horizon)
         if regimes is not None:
-            keep_regime = np.isin(arrays["trial_regime"][trial], list(regimes))
+            keep_regime = np.isin(data.trial_regime[trial], list(regimes))
             starts, trial = starts[keep_regime], trial[keep_regime]
         if max_samples and len(starts) > max_samples:
             keep = np.linspace(0, len(starts) - 1, max_samples).round().astype(np.int64)
@@ -151,8 +191,9 @@ class BlockWindows(Dataset):
         self.starts = torch.from_numpy(starts)
         self.trial = torch.from_numpy(trial)
         self.class_index = torch.from_numpy(trial_index[trial] if len(trial) else trial)
-        self.regime = arrays["trial_regime"][trial]  # (NW,) str
-        self.ka = torch.from_numpy(arrays["trial_ka"][trial].reshape(len(trial), 3))  # NW x 3 float64
+        self.regime = data.trial_regime[trial]  # (NW,) str
+        self.role = None if data.trial_role is None else data.trial_role[trial]  # (NW,) str, None if the file has no roles
+        self.ka = torch.from_numpy(data.trial_ka[trial].reshape(len(trial), 3))  # NW x 3 float64
         self._offsets = torch.arange(history + horizon)
 
     def __len__(self) -> int:

@@ -1,4 +1,4 @@
-"""The ``preprocess`` stage: trials -> normalised block datasets (+ the D1/D2 embedding).
+"""The ``preprocess`` stage: trials -> normalised block datasets.
 
 Reads every trial below ``trials_dir`` (``<class>/<trial_id>.npz``, :mod:`pipeline.data.trial`),
 cuts each into non-overlapping blocks of M steps with :func:`block_features`, fits the
@@ -22,7 +22,9 @@ file stop the stage with an error naming the trial *before anything is written*.
 with at least one block but fewer than ``history_blocks + 1`` cannot give a single
 (history, next block) sample: it is skipped with a warning and listed in ``meta.json``.
 Outputs go to a temporary sibling directory first and replace ``out_dir`` by renames, so
-an interrupted run leaves the previous output (or none), never half of one.
+an interrupted run leaves the previous output (or none), never half of one; the stage makes
+the D1/D2 embedding (:mod:`pipeline.evaluation.embedding`) inside :func:`staged_preprocess`'s
+block, before that replacement.
 """
 
 from __future__ import annotations
@@ -31,15 +33,17 @@ import logging
 import os
 import shutil
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, Iterator, List, Sequence
 
 import numpy as np
 
-from pipeline.atomic import atomic_write_json, atomic_write_npz
+from pipeline.atomic import atomic_write_json
 from pipeline.config import Params
 from pipeline.data.blocks import block_features
+from pipeline.data.datasets import SplitData, save_split
 from pipeline.seeding import stable_seed
 from pipeline.data.normalize import Normalizer
 from pipeline.data.trial import Trial, TrialFormatError, load_trial, trial_paths
@@ -71,40 +75,11 @@ class TrialBlocks:
 
 
 @dataclass
-class SplitData:
-    """The concatenated, normalised blocks of one split (the ``<split>.npz`` arrays)."""
-
-    blocks: np.ndarray  # NB x M x 9 float32
-    trial_start: np.ndarray  # (NT+1,) int64
-    trial_id: np.ndarray  # (NT,) str
-    trial_class: np.ndarray  # (NT,) str
-    trial_role: np.ndarray  # (NT,) str
-    trial_regime: Optional[np.ndarray] = None  # (NT,) str: tracking | exploration (default tracking)
-    trial_ka: Optional[np.ndarray] = None  # (NT, 3) float64, NaN if unknown (the default)
-
-    def __post_init__(self) -> None:
-        n = len(self.trial_id)
-        if self.trial_regime is None:
-            self.trial_regime = np.array(["tracking"] * n, dtype=str)
-        if self.trial_ka is None:
-            self.trial_ka = np.full((n, 3), np.nan)
-
-    @property
-    def n_trials(self) -> int:
-        return int(self.trial_id.shape[0])
-
-    def trial_blocks(self, i: int) -> np.ndarray:
-        """Blocks of trial ``i``: ``NB_i x M x 9``."""
-        return self.blocks[self.trial_start[i]:self.trial_start[i + 1]]
-
-
-@dataclass
 class PreprocessResult:
     out_dir: Path
     meta: Dict
     splits: Dict[str, SplitData]
     normalizer: Normalizer
-    embedding: Optional[Dict] = None
     skipped: List[Dict[str, str]] = field(default_factory=list)
 
 
@@ -262,23 +237,6 @@ def build_split(trials: Sequence[TrialBlocks], normalizer: Normalizer, block_siz
     )
 
 
-SPLIT_ARRAYS = ("blocks", "trial_start", "trial_id", "trial_class", "trial_role", "trial_regime", "trial_ka")
-
-
-def save_split(data: SplitData, path: Path) -> None:
-    atomic_write_npz(path, {k: getattr(data, k) for k in SPLIT_ARRAYS})
-
-
-def load_split(path: Path | str) -> SplitData:
-    """Read a ``<split>.npz`` written by :func:`save_split`."""
-    path = Path(path)
-    if not path.exists():
-        raise PreprocessError(f"{path}: block file not found (run the preprocess stage)")
-    with np.load(path, allow_pickle=False) as z:
-        # files of an older preprocess lack regime and Ka: the defaults (tracking, unknown)
-        return SplitData(**{k: np.array(z[k]) for k in SPLIT_ARRAYS if k in z.files})
-
-
 def _counts(trials: Sequence[TrialBlocks]) -> Dict:
     per_class: Dict[str, Dict[str, int]] = {}
     per_regime: Dict[str, Dict[str, int]] = {}
@@ -302,21 +260,15 @@ def _replace_dir(tmp: Path, out_dir: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-_write_json = atomic_write_json
-
-
 # --------------------------------------------------------------------------- the stage
-def preprocess(
-    params: Params,
-    trials_dir: Path | str,
-    out_dir: Path | str,
-    embedding_plot: Optional[Path | str] = None,
-    embedding_metrics: Optional[Path | str] = None,
-) -> PreprocessResult:
-    """Trials -> ``out_dir`` block datasets; with both embedding paths, also the D1/D2 t-SNE.
+@contextmanager
+def staged_preprocess(params: Params, trials_dir: Path | str, out_dir: Path | str) -> Iterator[PreprocessResult]:
+    """Trials -> ``out_dir`` block datasets, committed when the ``with`` block ends.
 
-    The embedding (``plots/embedding.png``, ``metrics/embedding.json``) is computed from the
-    normalised training blocks just built (see :mod:`pipeline.evaluation.embedding`).
+    Yields the result while the new files are still in a temporary sibling of ``out_dir``:
+    the caller's own outputs (the stage's D1/D2 embedding) are made inside the block, and
+    an exception there (or here) leaves ``out_dir`` as it was, with no new half of it.
+    ``result.out_dir`` is the final directory.
     """
     pp = params.preprocess
     out_dir = Path(out_dir)
@@ -350,17 +302,16 @@ def preprocess(
             save_split(splits[s], tmp / f"{s}.npz")
         normalizer.save(tmp / "stats.json")
         atomic_write_json(tmp / "meta.json", meta)
-        embedding = None
-        if embedding_plot is not None and embedding_metrics is not None:
-            # inside the try: a failing embedding leaves no new data/blocks either
-            from pipeline.evaluation.embedding import embed_d1_d2
-
-            embedding = embed_d1_d2(splits["train"], pp.embedding, params.seed, Path(embedding_plot),
-                                    others=[splits["val"], splits["test"]])
-            _write_json(Path(embedding_metrics), embedding)
+        yield PreprocessResult(out_dir, meta, splits, normalizer, skipped)
         _replace_dir(tmp, out_dir)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     log.info("preprocess: %s", {s: meta["splits"][s]["blocks"] for s in SPLITS})
-    return PreprocessResult(out_dir, meta, splits, normalizer, embedding, skipped)
+
+
+def preprocess(params: Params, trials_dir: Path | str, out_dir: Path | str) -> PreprocessResult:
+    """Trials -> ``out_dir`` block datasets (:func:`staged_preprocess` with nothing added)."""
+    with staged_preprocess(params, trials_dir, out_dir) as result:
+        pass
+    return result

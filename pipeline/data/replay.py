@@ -135,25 +135,3 @@ def compare(r: Replay) -> Dict[str, object]:
         "rmse_f_z_n": rmse_f,
     }
 
-
-def plot_replay(r: Replay, path: str) -> None:
-    """``p_z(t)`` and ``f_z(t)``, real against simulated, in two panels (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-    ax1.plot(r.t, r.real_p_z * 1000, label="real")
-    ax1.plot(r.t, r.sim_p_z * 1000, label="sim")
-    ax1.set_ylabel("p_z - p_z(0) (mm)")
-    ax1.legend()
-    ax1.set_title(f"{r.real.trial_id}: {r.class_name}, Ka {r.ka:g}")
-    ax2.plot(r.t, r.real_f_z, label="real")
-    ax2.plot(r.t, r.sim_f_z, label="sim")
-    ax2.set_ylabel("f_z (N)")
-    ax2.set_xlabel("t (s)")
-    fig.tight_layout()
-    from pipeline.evaluation.figures import save_png  # the one PNG writer (no version metadata)
-
-    save_png(fig, path, dpi=100)

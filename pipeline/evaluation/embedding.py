@@ -126,7 +126,7 @@ def plot_embeddings(emb: Dict[str, np.ndarray], labels: np.ndarray, scores: Dict
 
 
 def _merge(parts: Sequence) -> SimpleNamespace:
-    """Concatenate preprocess ``SplitData`` objects (blocks, offsets, per-trial labels)."""
+    """Concatenate ``SplitData`` (:mod:`pipeline.data.datasets`) objects (blocks, offsets, per-trial labels)."""
     starts, off = [np.zeros(1, dtype=np.int64)], 0
     for p in parts:
         starts.append(p.trial_start[1:] + off)
@@ -140,7 +140,7 @@ def _merge(parts: Sequence) -> SimpleNamespace:
 
 
 def embed_d1_d2(train, cfg: EmbeddingConfig, seed: int, plot_path: Path, others: Sequence = ()) -> Dict:
-    """t-SNE of D1 and D2 on the same sequences of ``train`` (a preprocess ``SplitData``).
+    """t-SNE of D1 and D2 on the same sequences of ``train`` (a ``SplitData`` (:mod:`pipeline.data.datasets`)).
 
     If the training split has fewer than two classes (e.g. recordings with one seen
     object) there is no class structure to compare, so the trials of ``others`` (the

@@ -18,6 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipeline.atomic import atomic_write_bytes  # noqa: E402
+from pipeline.data.replay import Replay  # noqa: E402
 
 DPI = 120
 # no "Software" (matplotlib version) chunk: the image depends on the data only
@@ -97,3 +98,20 @@ def sawing_trajectories(class_name: str, trajectories: Sequence[Trajectory], pat
     ax_y.legend(fontsize="small")
     fig.tight_layout()
     _save(fig, Path(path))
+
+
+def replay_figure(r: Replay, path: Path | str) -> None:
+    """``p_z(t)`` and ``f_z(t)`` of a replay (:func:`pipeline.data.replay.run_replay`), real
+    against simulated, in two panels (PNG)."""
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    ax1.plot(r.t, r.real_p_z * 1000, label="real")
+    ax1.plot(r.t, r.sim_p_z * 1000, label="sim")
+    ax1.set_ylabel("p_z - p_z(0) (mm)")
+    ax1.legend()
+    ax1.set_title(f"{r.real.trial_id}: {r.class_name}, Ka {r.ka:g}")
+    ax2.plot(r.t, r.real_f_z, label="real")
+    ax2.plot(r.t, r.sim_f_z, label="sim")
+    ax2.set_ylabel("f_z (N)")
+    ax2.set_xlabel("t (s)")
+    fig.tight_layout()
+    save_png(fig, path, dpi=100)

@@ -51,7 +51,7 @@ from tqdm import tqdm
 from pipeline.atomic import atomic_write_text
 from pipeline.config import Params
 from pipeline.data.blocks import FEATURES
-from pipeline.data.datasets import BlocksFormatError, BlockWindows, load_blocks_file
+from pipeline.data.datasets import BlocksFormatError, BlockWindows, load_split
 from pipeline.data.normalize import Normalizer
 from pipeline.models.damping_law import DampingLawPredictor
 from pipeline.models.io import list_seeds, load_model
@@ -115,20 +115,21 @@ def damping_law_predictor(normalizer: Normalizer, dt: float) -> Predictor:
 
 
 # --------------------------------------------------------------------------- split files
-def check_split(path: Path | str) -> Path:
+def check_split(path: Path | str) -> int:
     """Fail early, naming the file, if a ``data/blocks/<split>.npz`` is missing or malformed
-    (the shared format check of :func:`load_blocks_file`, with every array evaluation reads)."""
+    (:func:`~pipeline.data.datasets.load_split`, with every array evaluation reads); returns
+    the file's block size ``M``."""
     try:
-        load_blocks_file(path, SPLIT_ARRAYS)
+        return int(load_split(path, SPLIT_ARRAYS).blocks.shape[1])
     except BlocksFormatError as exc:
         raise EvaluationError(str(exc)) from exc
-    return Path(path)
 
 
-def _trial_roles(split_npz: Path | str) -> np.ndarray:
-    """``trial_role (NT,)`` of a split as strings."""
-    with np.load(split_npz, allow_pickle=False) as z:
-        return z["trial_role"].astype(str)
+def _window_roles(windows: BlockWindows) -> np.ndarray:
+    """``(NW,)`` role (seen | unseen) of each window's trial."""
+    if windows.role is None:
+        raise EvaluationError(f"{windows.path}: missing trial_role (re-run the preprocess stage)")
+    return windows.role
 
 
 # --------------------------------------------------------------------------- the error
@@ -213,7 +214,7 @@ def test_mse(
     seen-class trials, unseen-class trials and all of them (pooled): ``{seen, unseen, total}``.
     A role without a window (no trial, or none long enough) is ``None``."""
     windows = _windows(split_npz, history, horizon)
-    roles = _trial_roles(split_npz)[windows.trial.numpy()]  # (NW,) role of each window
+    roles = _window_roles(windows)
     errors = window_errors(predictor, windows, normalizer, batch_size).sum(axis=2)  # NW x H
     per_window = errors.mean(axis=1) / (windows.block_size * 3)  # every window has H x M x 3 entries
     out: Dict[str, Optional[float]] = {}
@@ -238,7 +239,7 @@ def regime_table(
     regime ``tracking`` | ``exploration``, role ``seen`` | ``unseen`` | ``total``; None
     without a window), on the windows of ``L + horizon`` blocks (see the module docstring)."""
     windows = _windows(split_npz, history, horizon)
-    roles = _trial_roles(split_npz)[windows.trial.numpy()]
+    roles = _window_roles(windows)
     regimes = windows.regime
     errors = window_errors(predictor, windows, normalizer, batch_size)  # NW x H x 3
     M = windows.block_size
@@ -417,10 +418,10 @@ def evaluate_variant(
     stats = blocks_dir / "stats.json"
     if not stats.exists():
         raise EvaluationError(f"{stats}: normaliser statistics not found (run the preprocess stage)")
-    val_npz, test_npz = check_split(blocks_dir / "val.npz"), check_split(blocks_dir / "test.npz")
+    val_npz, test_npz = blocks_dir / "val.npz", blocks_dir / "test.npz"
+    block_size = check_split(val_npz)
+    check_split(test_npz)
     normalizer = Normalizer.load(stats)
-    with np.load(val_npz, allow_pickle=False) as z:
-        block_size = int(z["blocks"].shape[1])
     if block_size != params.preprocess.block_size:
         raise EvaluationError(
             f"{val_npz}: blocks of {block_size} steps but preprocess.block_size is "

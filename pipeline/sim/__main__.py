@@ -65,7 +65,9 @@ def _replay(args: argparse.Namespace, params) -> int:
         return 2
     out = replay.compare(r)
     if args.plot:
-        replay.plot_replay(r, args.plot)
+        from pipeline.evaluation.figures import replay_figure
+
+        replay_figure(r, args.plot)
         out["plot"] = args.plot
     print(json.dumps(out, sort_keys=True, indent=None if args.json else 2))
     return 0
