@@ -51,8 +51,7 @@ classes:                     # each class's trials.train / trials.val add up to 
     split: seen
     shape: cylinder
     size: {width: [0.030, 0.038], height: [0.030, 0.036], length: [0.10, 0.14], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 20.0, skin_toughness: 120.0, skin_thickness: 0.002, stiffness: 1.0e5,
-               mu_static: 0.35, mu_kinetic: 0.25, flank_pressure: 800.0, damping: 2.0}
+    material: {flesh_toughness: 20.0, skin_toughness: 120.0, skin_thickness: 0.002, stiffness: 1.0e5, mu_static: 0.35, mu_kinetic: 0.25, flank_pressure: 800.0, damping: 2.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.005, 0.005, 0.005], descent_rate: 0.0025, saw_amplitude: 0.010, saw_frequency: 0.4}
       object_jitter: 0.2
@@ -61,8 +60,7 @@ classes:                     # each class's trials.train / trials.val add up to 
     split: seen
     shape: shell
     size: {width: [0.060, 0.080], height: [0.060, 0.075], length: [0.07, 0.09], wall: [0.005, 0.007]}
-    material: {flesh_toughness: 150.0, skin_toughness: 850.0, skin_thickness: 0.001, stiffness: 1.1e7,
-               mu_static: 0.8, mu_kinetic: 0.3, flank_pressure: 1500.0, damping: 3.0}
+    material: {flesh_toughness: 150.0, skin_toughness: 850.0, skin_thickness: 0.001, stiffness: 1.1e7, mu_static: 0.8, mu_kinetic: 0.3, flank_pressure: 1500.0, damping: 3.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.003, saw_amplitude: 0.015, saw_frequency: 0.6}
       object_jitter: 0.2
@@ -71,8 +69,7 @@ classes:                     # each class's trials.train / trials.val add up to 
     split: seen
     shape: cylinder
     size: {width: [0.035, 0.045], height: [0.035, 0.045], length: [0.15, 0.20], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 125.0, skin_toughness: 450.0, skin_thickness: 0.0015, stiffness: 2.5e6,
-               mu_static: 0.5, mu_kinetic: 0.35, flank_pressure: 2500.0, damping: 5.0}
+    material: {flesh_toughness: 125.0, skin_toughness: 450.0, skin_thickness: 0.0015, stiffness: 2.5e6, mu_static: 0.5, mu_kinetic: 0.35, flank_pressure: 2500.0, damping: 5.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.0022, saw_amplitude: 0.015, saw_frequency: 0.5}
       object_jitter: 0.2
@@ -81,8 +78,7 @@ classes:                     # each class's trials.train / trials.val add up to 
     split: seen
     shape: box
     size: {width: [0.050, 0.070], height: [0.040, 0.060], length: [0.08, 0.12], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 8.0, skin_toughness: 15.0, skin_thickness: 0.002, stiffness: 8.0e3,
-               mu_static: 0.15, mu_kinetic: 0.12, flank_pressure: 100.0, damping: 1.0}
+    material: {flesh_toughness: 8.0, skin_toughness: 15.0, skin_thickness: 0.002, stiffness: 8.0e3, mu_static: 0.15, mu_kinetic: 0.12, flank_pressure: 100.0, damping: 1.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.006, 0.006, 0.006], descent_rate: 0.0035, saw_amplitude: 0.005, saw_frequency: 0.2}
       object_jitter: 0.2
@@ -91,8 +87,7 @@ classes:                     # each class's trials.train / trials.val add up to 
     split: seen
     shape: cylinder
     size: {width: [0.055, 0.070], height: [0.055, 0.070], length: [0.15, 0.20], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 110.0, skin_toughness: 450.0, skin_thickness: 0.0015, stiffness: 1.5e6,
-               mu_static: 0.9, mu_kinetic: 0.5, flank_pressure: 2000.0, damping: 8.0}
+    material: {flesh_toughness: 110.0, skin_toughness: 450.0, skin_thickness: 0.0015, stiffness: 1.5e6, mu_static: 0.9, mu_kinetic: 0.5, flank_pressure: 2000.0, damping: 8.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.0025, saw_amplitude: 0.020, saw_frequency: 0.7}
       object_jitter: 0.2
@@ -101,8 +96,7 @@ classes:                     # each class's trials.train / trials.val add up to 
     split: seen
     shape: cylinder
     size: {width: [0.035, 0.045], height: [0.035, 0.045], length: [0.15, 0.20], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 100.0, skin_toughness: 350.0, skin_thickness: 0.001, stiffness: 2.0e6,
-               mu_static: 0.55, mu_kinetic: 0.4, flank_pressure: 2500.0, damping: 5.0}
+    material: {flesh_toughness: 100.0, skin_toughness: 350.0, skin_thickness: 0.001, stiffness: 2.0e6, mu_static: 0.55, mu_kinetic: 0.4, flank_pressure: 2500.0, damping: 5.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.0022, saw_amplitude: 0.015, saw_frequency: 0.5}
       object_jitter: 0.2
@@ -111,8 +105,7 @@ classes:                     # each class's trials.train / trials.val add up to 
     split: seen
     shape: cylinder
     size: {width: [0.025, 0.035], height: [0.025, 0.035], length: [0.10, 0.15], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 400.0, skin_toughness: 400.0, skin_thickness: 0.0005, stiffness: 6.0e6,
-               mu_static: 0.5, mu_kinetic: 0.35, flank_pressure: 4000.0, damping: 5.0}
+    material: {flesh_toughness: 400.0, skin_toughness: 400.0, skin_thickness: 0.0005, stiffness: 6.0e6, mu_static: 0.5, mu_kinetic: 0.35, flank_pressure: 4000.0, damping: 5.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.005, 0.005, 0.005], descent_rate: 0.002, saw_amplitude: 0.020, saw_frequency: 0.6}
       object_jitter: 0.2
@@ -121,8 +114,7 @@ classes:                     # each class's trials.train / trials.val add up to 
     split: unseen
     shape: box
     size: {width: [0.040, 0.060], height: [0.025, 0.040], length: [0.06, 0.10], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 60.0, skin_toughness: 80.0, skin_thickness: 0.001, stiffness: 3.0e5,
-               mu_static: 0.9, mu_kinetic: 0.7, flank_pressure: 3000.0, damping: 6.0}
+    material: {flesh_toughness: 60.0, skin_toughness: 80.0, skin_thickness: 0.001, stiffness: 3.0e5, mu_static: 0.9, mu_kinetic: 0.7, flank_pressure: 3000.0, damping: 6.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.004, 0.004, 0.004], descent_rate: 0.0025, saw_amplitude: 0.010, saw_frequency: 0.5}
       object_jitter: 0.2
@@ -131,8 +123,7 @@ classes:                     # each class's trials.train / trials.val add up to 
     split: unseen
     shape: cylinder
     size: {width: [0.050, 0.065], height: [0.040, 0.055], length: [0.08, 0.11], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 180.0, skin_toughness: 160.0, skin_thickness: 0.001, stiffness: 2.0e6,
-               mu_static: 0.6, mu_kinetic: 0.4, flank_pressure: 4000.0, damping: 6.0}
+    material: {flesh_toughness: 180.0, skin_toughness: 160.0, skin_thickness: 0.001, stiffness: 2.0e6, mu_static: 0.6, mu_kinetic: 0.4, flank_pressure: 4000.0, damping: 6.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.002, saw_amplitude: 0.020, saw_frequency: 0.6}
       object_jitter: 0.2
@@ -141,8 +132,7 @@ classes:                     # each class's trials.train / trials.val add up to 
     split: unseen
     shape: cylinder
     size: {width: [0.050, 0.060], height: [0.050, 0.060], length: [0.06, 0.08], wall: [0.002, 0.003]}
-    material: {flesh_toughness: 40.0, skin_toughness: 700.0, skin_thickness: 0.004, stiffness: 8.0e5,
-               mu_static: 0.7, mu_kinetic: 0.45, flank_pressure: 3000.0, damping: 5.0}
+    material: {flesh_toughness: 40.0, skin_toughness: 700.0, skin_thickness: 0.004, stiffness: 8.0e5, mu_static: 0.7, mu_kinetic: 0.45, flank_pressure: 3000.0, damping: 5.0}
     gains:
       cls: {kp: [2.0, 2.0, 2.0], ka: [0.003, 0.003, 0.003], descent_rate: 0.002, saw_amplitude: 0.020, saw_frequency: 0.7}
       object_jitter: 0.2

@@ -4,6 +4,7 @@ applying the best parameters."""
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import shlex
@@ -22,7 +23,8 @@ from optuna.trial import TrialState
 from conftest import make_blocks_dir
 from pipeline.config import PROJECT_ROOT, load_params, to_dict
 from pipeline.tune.cli import main
-from pipeline.tune.export import apply_to_params, dvc_command, format_value, nested_fragment, write_best
+from pipeline.tune.export import (ExportError, apply_to_params, dvc_command, format_value, nested_fragment,
+                                  round_trip_yaml, write_best)
 from pipeline.tune.runner import run_worker
 from pipeline.tune.spaces import SpaceError, load_space, to_overrides
 
@@ -320,14 +322,37 @@ def test_apply_changes_only_the_tuned_values(project):
               "mpc.cost.c_v": 3.0e-06}
     changed = apply_to_params(project, values)
     after = (project / "params.yaml").read_text()
-    diff = [(a, b) for a, b in zip(before.splitlines(), after.splitlines()) if a != b]
-    assert len(before.splitlines()) == len(after.splitlines()) and len(diff) == 3 and len(changed) == 3
-    assert ("      - {lr: 1.0e-4, weight_decay: 5.0e-4, epochs: 20}",
-            "      - {lr: 1.0e-4, weight_decay: 1.0e-05, epochs: 20}") in diff  # the 2nd stage only
-    assert any(a.startswith("    c_v: ") and b == "    c_v: 3.0e-06" for a, b in diff)
+    # the whole file, byte for byte: the three values, nothing else (comments, order, flow style kept)
+    lines = before.splitlines(keepends=True)
+    lr = lines.index("    lr: 1.0e-4\n", lines.index("  lstm_lr_c:\n"))
+    stage = [i for i, ln in enumerate(lines) if ln.startswith("      - {lr: ")][1]  # rnn's 2nd stage
+    c_v = next(i for i, ln in enumerate(lines) if ln.startswith("    c_v: "))
+    expected = list(lines)
+    expected[lr] = "    lr: 0.0002345\n"
+    expected[stage] = lines[stage].replace("weight_decay: 5.0e-4", "weight_decay: 1.0e-05")
+    expected[c_v] = "    c_v: 3.0e-06" + lines[c_v][len("    c_v: 1.0e-6"):]
+    assert lines[stage].startswith("      - {lr: 1.0e-4, weight_decay: 5.0e-4, epochs: 20}")
+    assert after == "".join(expected)
+    assert changed == ["models.lstm_lr_c.lr: 0.0001 -> 0.0002345", "models.rnn.stages.1.weight_decay: 0.0005 -> 1.0e-05",
+                       "mpc.cost.c_v: 1.0e-06 -> 3.0e-06"]
     p = load_params(project)
     assert p.models["lstm_lr_c"].lr == 2.345e-4 and p.models["rnn"].stages[1].weight_decay == 1e-05
     assert p.mpc.cost.c_v == 3.0e-06 and p.models["rnn"].stages[0].weight_decay == 5.0e-4
+    with pytest.raises(ExportError, match="'mpc.cost.nope' is not written"):
+        apply_to_params(project, {"mpc.cost.nope": 1.0})
+    with pytest.raises(ExportError, match="'mpc.cost' is a section"):
+        apply_to_params(project, {"mpc.cost": 1.0})
+    assert (project / "params.yaml").read_text() == after  # refused: the file is untouched
+
+
+def test_params_yaml_round_trips_byte_for_byte():
+    """--apply dumps the whole file: ruamel must write params.yaml back as it is (a flow
+    mapping wrapped by hand over two lines would be joined: keep each on one line)."""
+    text = (PROJECT_ROOT / "params.yaml").read_text()
+    rt = round_trip_yaml()
+    buf = io.StringIO()
+    rt.dump(rt.load(text), buf)
+    assert buf.getvalue() == text
 
 
 def test_dvc_command_and_fragment_mean_the_same_as_apply(project, tmp_path):

@@ -1,14 +1,17 @@
 """The best trial back into the pipeline: a params fragment, a ``dvc exp run`` command, and
 ``--apply`` into ``params.yaml``.
 
-``--apply`` is a line edit: ruamel (round-trip) finds where each tuned value sits in the
-file and only that scalar's text is replaced, so comments, order, flow mappings and line
-wrapping of every other line stay byte for byte.  The edited text is validated with the
-params schema before it replaces the file (atomically).
+``--apply`` is a ruamel.yaml round trip: load ``params.yaml``, set the tuned dotted keys,
+dump.  Comments, key order, flow mappings and quoting are kept (ruamel does not keep a flow
+mapping wrapped by hand over two lines: ``params.yaml`` has none, a test checks that the
+file's round trip is byte-identical).  The dotted keys are set with ``OmegaConf.update`` on
+the file's tree; the scalars that changed go into the round-trip document.  The new text
+is validated with the params schema before it replaces the file (atomically).
 """
 
 from __future__ import annotations
 
+import io
 import shlex
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Tuple
@@ -48,31 +51,17 @@ def nested_fragment(values: Mapping[str, Any], base_tree: Mapping[str, Any]) -> 
     """Dotted keys -> a nested dict of just those keys.  A key inside a list
     (``models.rnn.stages.0.lr``) brings its whole list, from ``base_tree`` with the tuned
     entries set, because merging a partial list would replace the rest of it."""
-    out: Dict[str, Any] = {}
+    base = OmegaConf.create(dict(base_tree))
+    out = OmegaConf.create()
     for key, value in values.items():
         parts = key.split(".")
         idx = next((i for i, p in enumerate(parts) if p.isdigit()), None)
-        node = out
-        stop = len(parts) - 1 if idx is None else idx - 1
-        for part in parts[:stop]:
-            node = node.setdefault(part, {})
-        if idx is None:
-            node[parts[-1]] = value
-            continue
-        lst_key = parts[idx - 1]
-        if lst_key not in node:
-            src = base_tree
-            for part in parts[:idx]:
-                src = src[part]
-            node[lst_key] = yaml.safe_load(yaml.safe_dump(list(src)))  # deep copy
-        target = node[lst_key]
-        for part in parts[idx:-1]:
-            target = target[int(part)] if isinstance(target, list) else target[part]
-        if isinstance(target, list):
-            target[int(parts[-1])] = value
-        else:
-            target[parts[-1]] = value
-    return out
+        if idx is not None:
+            list_key = ".".join(parts[:idx])
+            if OmegaConf.select(out, list_key) is None:
+                OmegaConf.update(out, list_key, OmegaConf.select(base, list_key), merge=False)  # a copy
+        OmegaConf.update(out, key, value, merge=False)
+    return OmegaConf.to_container(out)  # type: ignore[return-value]
 
 
 def dvc_command(values: Mapping[str, Any]) -> str:
@@ -99,44 +88,57 @@ def write_best(root: Path, study: str, values: Mapping[str, Any], value: float) 
     return frag, cmd
 
 
-def _value_span(text_lines: List[str], line: int, col: int) -> Tuple[int, int]:
-    """Columns [start, end) of the plain scalar (a number, a word) starting at (line, col):
-    it ends at a flow separator, a space (before a comment) or the end of the line."""
-    src = text_lines[line]
-    end = col
-    while end < len(src) and src[end] not in ",}] \t\r\n#":
-        end += 1
-    return col, end
+def round_trip_yaml() -> YAML:
+    """The ruamel.yaml round-trip reader/writer of ``params.yaml``'s style: 2-space mappings,
+    list items indented by 2 under their key, no re-wrapping of long lines."""
+    rt = YAML()
+    rt.preserve_quotes = True
+    rt.width = 4096
+    rt.indent(mapping=2, sequence=4, offset=2)
+    return rt
+
+
+def _yaml_scalar(value: Any) -> Any:
+    """``value`` as ruamel loads its :func:`format_value` text (a float keeps ``1.0e-05``)."""
+    return YAML().load(format_value(value))
+
+
+def _set_changed(doc: Any, before: Any, after: Any) -> None:
+    """Write into the round-trip tree ``doc`` every scalar where ``after`` differs from
+    ``before`` (plain trees of the same shape as ``doc``)."""
+    for k in (range(len(after)) if isinstance(after, list) else after):
+        if isinstance(after[k], (dict, list)):
+            _set_changed(doc[k], before[k], after[k])
+        elif after[k] != before[k] or type(after[k]) is not type(before[k]):
+            doc[k] = _yaml_scalar(after[k])
+
+
+_ABSENT = object()
 
 
 def apply_to_params(root: Path, values: Mapping[str, Any]) -> List[str]:
     """Set ``values`` (dotted key -> value) in ``root/params.yaml`` in place; returns the
-    changed lines as ``old -> new`` descriptions.  Keys must already be in the file."""
+    changes as ``key: old -> new``.  Keys must already be in the file, as values."""
     path = Path(root) / PARAMS_FILE
     text = path.read_text()
-    lines = text.splitlines(keepends=True)
-    doc = YAML().load(text)
-    edits: List[Tuple[int, int, int, str, str]] = []
+    rt = round_trip_yaml()
+    doc = rt.load(text)
+    before = OmegaConf.create(text)
+    after = before.copy()
+    changed: List[str] = []
     for key, value in values.items():
-        parts = key.split(".")
-        node: Any = doc
-        try:
-            for part in parts[:-1]:
-                node = node[int(part)] if isinstance(node, list) else node[part]
-            last: Any = int(parts[-1]) if isinstance(node, list) else parts[-1]
-            node[last]  # noqa: B018 - must exist in the file
-            line, col = node.lc.item(last) if isinstance(node, list) else node.lc.value(last)
-        except (KeyError, IndexError, ValueError, TypeError):
-            raise ExportError(f"{path}: '{key}' is not written in the file; add it before --apply") from None
-        if isinstance(node[last], (dict, list)):
+        old = OmegaConf.select(before, key, default=_ABSENT)
+        if old is _ABSENT:
+            raise ExportError(f"{path}: '{key}' is not written in the file; add it before --apply")
+        if OmegaConf.is_config(old):
             raise ExportError(f"{path}: '{key}' is a section, not a value")
-        start, end = _value_span(lines, line, col)
-        new = format_value(value)
-        edits.append((line, start, end, lines[line][start:end], new))
-    for line, start, end, _old, new in sorted(edits, key=lambda e: (e[0], -e[1])):
-        lines[line] = lines[line][:start] + new + lines[line][end:]
-    new_text = "".join(lines)
-    # the edit must mean exactly the tuned values and pass the schema before it is written
+        OmegaConf.update(after, key, value, merge=False)
+        changed.append(f"{key}: {format_value(old)} -> {format_value(value)}")
+    _set_changed(doc, OmegaConf.to_container(before), OmegaConf.to_container(after))
+    buf = io.StringIO()
+    rt.dump(doc, buf)
+    new_text = buf.getvalue()
+    # the new text must mean exactly the tuned values and pass the schema before it is written
     check = OmegaConf.create(new_text)
     for key, value in values.items():
         got = OmegaConf.select(check, key)
@@ -147,4 +149,4 @@ def apply_to_params(root: Path, values: Mapping[str, Any]) -> List[str]:
     except ParamsError as exc:
         raise ExportError(f"{path}: the tuned values do not validate: {exc}") from None
     atomic_write_text(path, new_text)
-    return [f"{k}: {old} -> {new}" for (line, s, e, old, new), k in zip(edits, values)]
+    return changed
