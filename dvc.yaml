@@ -49,7 +49,7 @@ plots:
         plots/train/lstm_dl/seed0/plots/metrics/val/loss.tsv: loss
       title: Training curves, seed 0 (val at the current curriculum horizon)
       x_label: optimizer step
-      y_label: MSE (normalised)
+      y_label: MSE (normalized)
   - plots/embedding.png
 stages:
   collect:

@@ -70,7 +70,7 @@ def sections(params: Params, stages: Dict[str, Any]) -> Dict[str, Any]:
             {"training_curves": {
                 "template": "linear", "x": "step", "y": training,
                 "title": f"Training curves, seed {first} (val at the current curriculum horizon)",
-                "x_label": "optimizer step", "y_label": "MSE (normalised)"}},
+                "x_label": "optimizer step", "y_label": "MSE (normalized)"}},
             *OTHER_PLOTS,
         ],
     }

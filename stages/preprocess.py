@@ -1,4 +1,4 @@
-"""DVC stage `preprocess`: trials -> data/blocks (normalised block datasets) + the D1/D2 embedding."""
+"""DVC stage `preprocess`: trials -> data/blocks (normalized block datasets) + the D1/D2 embedding."""
 
 import logging
 import sys

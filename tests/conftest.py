@@ -2,7 +2,7 @@
 
 :func:`make_blocks_dir` writes a small synthetic ``data/blocks/`` in the format of the
 ``preprocess`` stage (docs/architecture.md "Blocks"): ``{train,val,test}.npz`` with
-``blocks (NB, M, 9)`` float32 normalised, ``trial_start (NT+1,)`` int64, ``trial_id``,
+``blocks (NB, M, 9)`` float32 normalized, ``trial_start (NT+1,)`` int64, ``trial_id``,
 ``trial_class``, ``trial_role`` (NT,) strings, plus ``stats.json`` (the Normalizer fitted
 on train) and ``meta.json``.  The trials follow a damping-controller-like law so that a
 model can learn something: per step ``v = ka (f_s - f_r)`` with a spring-like contact

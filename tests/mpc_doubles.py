@@ -18,7 +18,7 @@ DT = 0.005
 
 class FreeSpaceDynamics(BlockDynamics):
     """Δp of step m of a block = -(m+1) Ka dt f_r (what u = Ka (f_s - f_r) does in free
-    space), in physical units when the normaliser is the identity.  The state counts the
+    space), in physical units when the normalizer is the identity.  The state counts the
     blocks seen (``1 x B x 1``) so state passing is exercised."""
 
     arch = "free_space"

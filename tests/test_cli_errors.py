@@ -51,7 +51,7 @@ def _cases(good: Path, bad: Path) -> Dict[str, Tuple[List[str], Path, str]]:
         "missing-train": (_stage("train", "rnn"), good,
                           "error: data/blocks/train.npz: missing (run the preprocess stage)"),
         "missing-evaluate": (_stage("evaluate", "rnn"), good,
-                             "error: data/blocks/stats.json: normaliser statistics not found (run the preprocess stage)"),
+                             "error: data/blocks/stats.json: normalizer statistics not found (run the preprocess stage)"),
         "missing-mpc": (_stage("mpc", "rnn"), good, "error: models/rnn: no trained model 'rnn' (run the train stage)"),
         "missing-recordings": (_module("pipeline.recordings", "import", "no/such/dir", "out"), good,
                                "error: no/such/dir: recordings directory not found"),

@@ -12,7 +12,7 @@ from pipeline.config import PROJECT_ROOT, load_params
 from pipeline.mpc.cost import cutting_cost
 from pipeline.data.normalize import Normalizer
 from pipeline.evaluation.closed_loop import (
-    METRIC_KEYS, TRAJECTORY_COLUMNS, TrialResult, plan_trials, realised_cost, run_closed_loop,
+    METRIC_KEYS, TRAJECTORY_COLUMNS, TrialResult, plan_trials, realized_cost, run_closed_loop,
     run_mpc_stage, saw_amplitude_mm, summarize, write_trajectories,
 )
 from pipeline.models.io import save_model
@@ -56,13 +56,13 @@ def test_summarize_averages_successes_and_counts_failures():
     json.dumps(m)  # valid JSON for DVC
 
 
-def test_realised_cost_is_the_planner_cost_over_measured_windows(params):
+def test_realized_cost_is_the_planner_cost_over_measured_windows(params):
     rng = np.random.default_rng(0)
     M, H = params.preprocess.block_size, params.mpc.horizon
     n = 7 * M + 3  # a trailing partial block is ignored
     p = np.cumsum(rng.normal(0, 1e-4, (n, 3)), axis=0) + [0.4, 0.0, 0.78]
     f_r = rng.uniform(0, 10, (n, 3))
-    got = realised_cost(p, f_r, 0.73, 0.001, params)
+    got = realized_cost(p, f_r, 0.73, 0.001, params)
     manual = []
     for j in range(7 - H + 1):
         P = torch.as_tensor(p[j * M:(j + H) * M].reshape(1, H, M, 3))

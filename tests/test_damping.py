@@ -44,7 +44,7 @@ def test_sawing_trajectory_descends_and_saws_around_the_centre():
     assert p_d[:, 1].max() == pytest.approx(0.03, abs=1e-6) and p_d[:, 1].min() == pytest.approx(-0.01, abs=1e-6)
     # dp_d is the derivative of p_d.
     np.testing.assert_allclose(np.gradient(p_d[:, 1], t), dp_d[:, 1], atol=2e-4)
-    # The scalar fast path agrees with the vectorised one.
+    # The scalar fast path agrees with the vectorized one.
     np.testing.assert_allclose(traj.at(1.3), np.concatenate(traj(1.3)), atol=1e-12)
 
 

@@ -40,7 +40,7 @@ def test_hand_computed_two_blocks():
     np.testing.assert_allclose(out[0, :, :, :2].numpy(), 0.0, atol=1e-15)
 
 
-def test_normalised_units_round_trip():
+def test_normalized_units_round_trip():
     rng = np.random.default_rng(0)
     norm = Normalizer(mean=rng.normal(size=9), std=rng.uniform(0.5, 2.0, size=9))
     M, H = 3, 2

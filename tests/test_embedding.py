@@ -14,7 +14,7 @@ def cfg():
 
 
 def _split(n_classes=3, trials_per_class=4, n_blocks=12, M=10, fr_separation=3.0, seed=0, names=None):
-    """Normalised-looking blocks where only f_r tells the classes apart: D1 (dp, f_s) has the
+    """Normalized-looking blocks where only f_r tells the classes apart: D1 (dp, f_s) has the
     same distribution in every class, D2 adds a class-dependent reference force."""
     rng = np.random.default_rng(seed)
     names = names or [f"class{c}" for c in range(n_classes)]

@@ -19,7 +19,7 @@ STD = np.array([0.001, 0.002, 0.0005, 1, 1, 1, 1, 1, 1], dtype=np.float64)
 
 
 def write_split(path: Path, trials, roles, classes=None) -> Path:
-    """A split npz (preprocess format) from a list of (NB, M, 9) normalised trials."""
+    """A split npz (preprocess format) from a list of (NB, M, 9) normalized trials."""
     lengths = [len(t) for t in trials]
     np.savez(
         path,
@@ -33,7 +33,7 @@ def write_split(path: Path, trials, roles, classes=None) -> Path:
 
 
 def tied_trial(rng, n_blocks: int, m: int) -> np.ndarray:
-    """Blocks whose displacement equals their reference force (normalised): Δp_k = f_r_k."""
+    """Blocks whose displacement equals their reference force (normalized): Δp_k = f_r_k."""
     b = rng.normal(size=(n_blocks, m, 9))
     b[..., 0:3] = b[..., 6:9]
     return b

@@ -1,4 +1,4 @@
-"""DVC experiments on a git-initialised copy of the project (test profile): DVCLive's
+"""DVC experiments on a git-initialized copy of the project (test profile): DVCLive's
 metrics and plots of training, ``dvc exp run -S`` against the baseline, and the data
 source switched by params alone."""
 

@@ -75,11 +75,11 @@ def test_stats_come_from_the_training_split_only(params, tmp_path):
     got = Normalizer.load(tmp_path / "blocks" / "stats.json")
     np.testing.assert_allclose(got.mean, want.mean, rtol=1e-12)
     np.testing.assert_allclose(got.std, want.std, rtol=1e-12)
-    # the normalised training blocks are zero-mean, unit-std per feature (where not constant)
+    # the normalized training blocks are zero-mean, unit-std per feature (where not constant)
     flat = res.splits["train"].blocks.reshape(-1, 9).astype(np.float64)
     np.testing.assert_allclose(flat.mean(0), 0.0, atol=1e-4)
     np.testing.assert_allclose(flat.std(0)[want.std != 1.0], 1.0, atol=1e-4)
-    # and the shifted test data is visibly not normalised to zero mean
+    # and the shifted test data is visibly not normalized to zero mean
     assert load_split(tmp_path / "blocks" / "test.npz").blocks[..., 3:6].mean() > 10
 
 

@@ -170,7 +170,7 @@ def test_fast_path_follows_weight_and_history_changes(arch, pairing):
     model = build_model(arch, M, pairing=pairing)
     history, future = _inputs(B=1, L=3, K=4, H=3, seed=6)
     _, before = _autograd_and_fast(model, history, future)
-    with torch.no_grad():  # an optimiser step: in place
+    with torch.no_grad():  # an optimizer step: in place
         for p in model.parameters():
             p.add_(0.05)
     ref, fast = _autograd_and_fast(model, history, future)

@@ -113,7 +113,7 @@ def test_training_reduces_the_multistep_error(tmp_path, blocks_dir):
     r = train_variant(p, "lstm", blocks_dir, tmp_path / "m", seed=0, cache_dir=tmp_path / "cache")
     curve = r["curve"]
     assert curve[-1]["train_loss"] < 0.5 * curve[0]["train_loss"], curve
-    # better than predicting the mean displacement (0 in normalised units)
+    # better than predicting the mean displacement (0 in normalized units)
     val = np.load(blocks_dir / "val.npz")["blocks"]
     assert min(row["val_loss_h"] for row in curve) < 0.6 * float((val[..., :3] ** 2).mean()), curve
 

@@ -401,7 +401,7 @@ def _result(outcome: str, time_to_cut: float | None):
                        mean_cost=1.0, saw_amplitude_mm=3.0, n_decisions=10, decision_ms_median=1.0, wall_s=0.1)
 
 
-def test_closed_loop_score_is_time_to_cut_with_failures_penalised():
+def test_closed_loop_score_is_time_to_cut_with_failures_penalized():
     from pipeline.tune.objectives import closed_loop_score
 
     results = [_result("success", 2.0), _result("success", 4.0), _result("timeout", None),

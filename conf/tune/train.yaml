@@ -1,6 +1,6 @@
 # Search space of `python -m pipeline.tune train --model NAME` (docs/tuning.md).
 # Keys are params dotted keys; {model} is the variant's name.  Objective: the validation
-# MSE at H = train.horizon (normalised units), minimised; unpromising trials are pruned
+# MSE at H = train.horizon (normalized units), minimized; unpromising trials are pruned
 # on the per-epoch validation loss at H (val_loss_h) through Lightning.
 direction: minimize
 n_trials: 30                 # default of --n-trials: finished trials in the study, in total

@@ -5,7 +5,7 @@ trajectory, a knife that follows it with a first-order lag, a measured force tha
 with the depth in the object plus noise, and the controller's reference force
 ``f_r = Ka^-1 (Kp e - dp_d)`` from :func:`pipeline.control.damping.reference_force`.
 Timed: the whole :func:`pipeline.data.preprocess.preprocess` call without the embedding
-(load, check, blocks, normalise, write), and separately the embedding at default size.
+(load, check, blocks, normalize, write), and separately the embedding at default size.
 """
 
 from __future__ import annotations

@@ -33,7 +33,7 @@ class BlocksFormatError(ValueError):
 
 @dataclass
 class SplitData:
-    """The concatenated, normalised blocks of one split (the ``<split>.npz`` arrays).
+    """The concatenated, normalized blocks of one split (the ``<split>.npz`` arrays).
 
     ``trial_id`` and ``trial_role`` are ``None`` when a file lacks them; ``trial_regime``
     defaults to ``tracking`` and ``trial_ka`` to NaN (files written before the exploration

@@ -1,4 +1,4 @@
-"""Zero-mean, unit-std feature normalisation, fitted on the training split only."""
+"""Zero-mean, unit-std feature normalization, fitted on the training split only."""
 
 from __future__ import annotations
 

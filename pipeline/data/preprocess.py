@@ -1,10 +1,10 @@
-"""The ``preprocess`` stage: trials -> normalised block datasets.
+"""The ``preprocess`` stage: trials -> normalized block datasets.
 
 Reads every trial below ``trials_dir`` (``<class>/<trial_id>.npz``, :mod:`pipeline.data.trial`),
 cuts each into non-overlapping blocks of M steps with :func:`block_features`, fits the
 :class:`Normalizer` on the training split only and writes ``out_dir``:
 
-- ``{train,val,test}.npz``: ``blocks (NB, M, 9)`` float32 normalised, trial by trial;
+- ``{train,val,test}.npz``: ``blocks (NB, M, 9)`` float32 normalized, trial by trial;
   ``trial_start (NT+1,)`` int64 offsets; ``trial_id``, ``trial_class``, ``trial_role``,
   ``trial_regime`` (``tracking`` | ``exploration``, NT,) and ``trial_ka`` (NT, 3) float64, the
   trial's admittance gain per axis (meta ``gains.ka`` of simulated trials, ``ka`` of
@@ -62,7 +62,7 @@ class PreprocessError(ValueError):
 
 @dataclass
 class TrialBlocks:
-    """One trial's blocks, before normalisation: ``blocks`` is ``NB x M x 9`` (float64)."""
+    """One trial's blocks, before normalization: ``blocks`` is ``NB x M x 9`` (float64)."""
 
     trial_id: str
     object_class: str
@@ -211,13 +211,13 @@ def load_trial_blocks(params: Params, trials_dir: Path | str,
         regime, ka = trial_regime_ka(trial, path)
         kept.append(TrialBlocks(trial.trial_id, trial.object_class, role, split, blocks, str(path), regime, ka))
     if not any(t.split == "train" for t in kept):
-        raise PreprocessError(f"{trials_dir}: no usable training trial; cannot fit the normalisation")
+        raise PreprocessError(f"{trials_dir}: no usable training trial; cannot fit the normalization")
     return kept, skipped
 
 
 # --------------------------------------------------------------------------- assembling
 def build_split(trials: Sequence[TrialBlocks], normalizer: Normalizer, block_size: int) -> SplitData:
-    """Concatenate and normalise the trials of one split (possibly none)."""
+    """Concatenate and normalize the trials of one split (possibly none)."""
     lengths = np.array([t.blocks.shape[0] for t in trials], dtype=np.int64)
     start = np.zeros(len(trials) + 1, dtype=np.int64)
     np.cumsum(lengths, out=start[1:])

@@ -11,7 +11,7 @@ torque limit and non-finite states; ``mpc.timeout_s`` of simulated time is a tim
 Metrics per trial (:class:`TrialResult`):
 
 - ``mean_cost``: the Appendix cost per decision averaged over the trial, computed on the
-  *realised* trajectory with the one cost implementation: for every block ``j`` the cost
+  *realized* trajectory with the one cost implementation: for every block ``j`` the cost
   of the measured blocks ``j .. j+H-1`` (positions ``H x M x 3``, the block's mean
   applied ``f_r`` on Y, Z as ``v``), averaged over ``j``.  The same number for the MPC,
   the oracle and the tracking controller, independent of the model's own predictions.
@@ -133,7 +133,7 @@ def plan_trials(params: Params, classes: Optional[Sequence[str]] = None,
     return specs
 
 
-def realised_cost(p: np.ndarray, f_r: np.ndarray, p_table: float, p_center: float, params: Params) -> float:
+def realized_cost(p: np.ndarray, f_r: np.ndarray, p_table: float, p_center: float, params: Params) -> float:
     """Mean cost per decision of a measured trajectory (see module docstring).
 
     p, f_r: ``N x 3`` positions (m) and applied reference forces (N) at the control rate.
@@ -192,7 +192,7 @@ def _load_normalizer(stats_path: Optional[Path]):
 
     stats = Path(stats_path) if stats_path is not None else DEFAULT_STATS
     if not stats.exists():
-        raise FileNotFoundError(f"{stats}: no normalisation statistics (run the preprocess stage)")
+        raise FileNotFoundError(f"{stats}: no normalization statistics (run the preprocess stage)")
     return Normalizer.load(stats)
 
 
@@ -212,7 +212,7 @@ def _load_learned_model(params: Params, model_dir: Optional[Path]):
 
 def damping_law_predictor(params: Params, normalizer):
     """The damping-law model as an MPC predictor with :func:`pipeline.models.rollout.rollout`'s
-    signature: ``(1 x L x M x 9, K x H x M x 3) -> K x H x M x 3`` normalised ``Δp̂``, the
+    signature: ``(1 x L x M x 9, K x H x M x 3) -> K x H x M x 3`` normalized ``Δp̂``, the
     knife moving at ``Ka (f_s - f_r)`` with ``f_s`` held at the last block and ``Ka = mpc.ka``."""
     from pipeline.models.damping_law import DampingLawPredictor
 
@@ -284,7 +284,7 @@ class TrialRunner:
             outcome=outcome,
             time_s=float(t[-1]) if len(t) else 0.0,
             time_to_cut_s=time_to_cut if outcome == "success" else None,
-            mean_cost=realised_cost(p, f_r, p_table, p_center, params),
+            mean_cost=realized_cost(p, f_r, p_table, p_center, params),
             saw_amplitude_mm=saw_amplitude_mm(p, float(env.object_top_z)),
             saw_reversals=sawing.saw_reversals(p[:, 1], p[:, 2], float(env.object_top_z), params.mpc.saw_hysteresis),
             lateral_travel_per_mm=sawing.lateral_travel_per_mm(p[:, 1], p[:, 2], float(env.object_top_z)),

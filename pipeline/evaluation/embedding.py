@@ -1,6 +1,6 @@
 """The paper's Fig. 2: t-SNE of D1 = {p, f_s} vs D2 = {p, f_s, f_r} multi-step sequences.
 
-Both datasets are the *same* normalised blocks (the preprocess output, Eq. "block" and
+Both datasets are the *same* normalized blocks (the preprocess output, Eq. "block" and
 "relative displacement"); D1 drops the reference-force features.  A sample is a sequence
 of ``sequence_blocks`` consecutive blocks of one trial, flattened (``S x M x 6`` or
 ``S x M x 9`` -> one vector).  Default data as in the paper: ``trials`` training trials

@@ -3,9 +3,9 @@ and Table II), and the constant-velocity baseline every learned model must beat.
 
 A *predictor* has the call signature of :func:`pipeline.models.rollout.rollout` with the
 model bound, plus the trials' gain: ``predictor(history, future_f_r, ka) -> dp_hat`` with
-``history`` ``B x L x M x 9`` normalised blocks, ``future_f_r`` ``B x H x M x 3`` normalised
+``history`` ``B x L x M x 9`` normalized blocks, ``future_f_r`` ``B x H x M x 3`` normalized
 reference forces, ``ka`` ``B x 3`` the windows' trial Ka and ``dp_hat`` ``B x H x M x 3``
-normalised predicted displacements.  A learned model is :func:`model_predictor` (the
+normalized predicted displacements.  A learned model is :func:`model_predictor` (the
 rollout; it ignores ``ka``); the baselines are :func:`const_velocity` and the damping law
 (:class:`pipeline.models.damping_law.DampingLawPredictor` with each trial's Ka).  One
 evaluation function serves all.
@@ -19,7 +19,7 @@ controller's feedback scores well on tracking and badly on exploration windows.
 Error definition (``horizon_error: per block`` in every metrics file):
 
 * The error is computed on the *relative displacements* of the blocks (the model's target),
-  denormalised with the training :class:`~pipeline.data.normalize.Normalizer` and expressed
+  denormalized with the training :class:`~pipeline.data.normalize.Normalizer` and expressed
   in mm^2.
 * ``MSE(h)`` is **per block**, not cumulative: the mean over windows and the M x 3 entries of
   the h-th predicted block of a recursive rollout of ``max_horizon`` blocks.  All horizons use
@@ -79,9 +79,9 @@ def const_velocity(history: torch.Tensor, future_f_r: torch.Tensor, ka: Optional
     """Constant-velocity extrapolation: every future block repeats the displacements of the
     last history block (the knife keeps moving as it just did, whatever the reference force).
 
-    history ``B x L x M x 9`` and future_f_r ``B x H x M x 3`` (normalised) ->
-    ``B x H x M x 3`` normalised displacements.  Repeating in normalised units equals
-    repeating in physical units: the normalisation is affine per feature.
+    history ``B x L x M x 9`` and future_f_r ``B x H x M x 3`` (normalized) ->
+    ``B x H x M x 3`` normalized displacements.  Repeating in normalized units equals
+    repeating in physical units: the normalization is affine per feature.
     """
     last_dp = history[:, -1:, :, FEATURES["dp"]]  # B x 1 x M x 3
     horizon = future_f_r.shape[1]
@@ -144,9 +144,9 @@ def window_errors(
     Each batch of windows (:class:`pipeline.data.datasets.BlockWindows`) gives the predictor
     the ``B x L x M x 9`` history, the future ``B x H x M x 3`` reference forces and the
     windows' trial Ka ``B x 3``; its ``B x H x M x 3`` prediction is compared with the true
-    displacements after denormalisation.  Returns ``(NW, H, 3)`` float64 in mm^2.
+    displacements after denormalization.  Returns ``(NW, H, 3)`` float64 in mm^2.
     """
-    # denormalising a difference only scales it: (a*s + m) - (b*s + m) = (a - b)*s
+    # denormalizing a difference only scales it: (a*s + m) - (b*s + m) = (a - b)*s
     scale = torch.as_tensor(normalizer.std[FEATURES["dp"]], dtype=torch.float64)
     out = np.empty((len(windows), windows.horizon, 3), dtype=np.float64)
     with torch.inference_mode():
@@ -307,7 +307,7 @@ def _nested_mean_std(values: Sequence[Any]) -> tuple[Any, Any]:
     return _round(m), _round(sd)
 
 
-def summarise(
+def summarize(
     per_seed_horizon: Dict[int, np.ndarray],
     per_seed_test: Dict[int, Dict[str, Optional[float]]],
     test_horizon: int,
@@ -417,7 +417,7 @@ def evaluate_variant(
         )
     stats = blocks_dir / "stats.json"
     if not stats.exists():
-        raise EvaluationError(f"{stats}: normaliser statistics not found (run the preprocess stage)")
+        raise EvaluationError(f"{stats}: normalizer statistics not found (run the preprocess stage)")
     val_npz, test_npz = blocks_dir / "val.npz", blocks_dir / "test.npz"
     block_size = check_split(val_npz)
     check_split(test_npz)
@@ -473,7 +473,7 @@ def evaluate_variant(
 
             per_seed_ranking[seed] = ranking_spearman(predictor, states, normalizer, params)
 
-    metrics, rows = summarise(per_seed_horizon, per_seed_test, ev.test_horizon, block_s,
+    metrics, rows = summarize(per_seed_horizon, per_seed_test, ev.test_horizon, block_s,
                               per_seed_curves, per_seed_tables, per_seed_ranking or None)
     if name in BASELINES:
         metrics["seeds"] = []  # deterministic: no training seed

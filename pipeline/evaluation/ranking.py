@@ -14,7 +14,7 @@ This metric asks exactly that, at decision states of the **test exploration tria
    ``mpc.horizon``, seeded per state) draws the candidates, and the oracle's scoring
    (:class:`pipeline.mpc.controller.MpcController`'s simulator score with
    :func:`pipeline.mpc.planner.score_in_simulator`: each candidate simulated for H blocks
-   from ``env.save_state()``, the realised positions priced by
+   from ``env.save_state()``, the realized positions priced by
    :func:`pipeline.mpc.cost.cutting_cost`) gives the true costs.  Saved with the MPC's
    online history (:meth:`MpcController.history`) in ``data/ranking/states.npz``.
 2. *Score* (:func:`ranking_spearman`, in the evaluate stage): the model prices the same
@@ -218,7 +218,7 @@ Predictor = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 class PredictorScorer(ModelScorer):
     """The MPC's :class:`ModelScorer` with any predictor ``(history, future_f_r, ka) -> Δp̂``
-    (normalised) in place of the rollout: the damping law, or a learned model."""
+    (normalized) in place of the rollout: the damping law, or a learned model."""
 
     def __init__(self, predictor: Predictor, normalizer: Normalizer, params: Params, block_size: int) -> None:
         # ModelScorer only reads the model's block size

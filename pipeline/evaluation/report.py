@@ -65,7 +65,7 @@ TARGET_COST_FRACTION = 7 / 9  # classes with a mean cost below the tracking cont
 TRAJECTORY_COLUMNS = ("class", "trial", "t", "p_y", "p_z")
 CURVE_COLUMNS = ("horizon", "horizon_s", "mse_mm2")
 MSE_DEFINITION = (
-    "The error is on the relative displacements of the blocks, denormalised with the training "
+    "The error is on the relative displacements of the blocks, denormalized with the training "
     "statistics. Test MSE: mean over the windows of L + H blocks, the H predicted blocks and their "
     "M x 3 entries; *Total* pools the windows of both groups. MSE vs horizon: per block (not "
     "cumulative), the error of the h-th predicted block of one recursive rollout, on the same "

@@ -2,7 +2,7 @@
 
 A model maps a sequence of block inputs ``x: B x T x 9M`` -- per block ``k`` the M steps
 of ``[Δp_k, f_s_k, v_k]`` flattened step-major (``M x 9`` -> ``9M``) -- to the
-normalised displacements of the next blocks ``B x T x 3M`` (``M x 3`` flattened), carrying
+normalized displacements of the next blocks ``B x T x 3M`` (``M x 3`` flattened), carrying
 a recurrent state between calls so that :func:`pipeline.models.rollout.rollout` can feed
 its own predictions back one block at a time.
 

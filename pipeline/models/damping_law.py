@@ -17,7 +17,7 @@ of the previous block up to step ``m - 1`` of this block:
 
 with ``u_{-1}[M-1]`` the last history step's command (its measured ``f_s`` and applied
 ``f_r``).  Computed in physical units (the :class:`~pipeline.data.normalize.Normalizer`
-undone and re-applied) and returned normalised, like the learned models.  It knows nothing of
+undone and re-applied) and returned normalized, like the learned models.  It knows nothing of
 the material: it is the baseline a learned model must beat, and the model of the
 damping-law MPC.
 """
@@ -90,18 +90,18 @@ def damping_law_dp(f_s_held: torch.Tensor, u_prev: torch.Tensor, f_r: torch.Tens
 
 
 class DampingLawPredictor:
-    """``predictor(history, future_f_r, ka) -> Δp̂``, normalised in and out.
+    """``predictor(history, future_f_r, ka) -> Δp̂``, normalized in and out.
 
     Args:
         normalizer: the training :class:`Normalizer` of the blocks.
         dt: control period (s), ``1 / sim.control_hz``.
 
     Call:
-        history: ``B x L x M x 9`` normalised blocks ``[Δp, f_s, f_r]``;
-        future_f_r: ``K x H x M x 3`` normalised reference forces of the predicted blocks
+        history: ``B x L x M x 9`` normalized blocks ``[Δp, f_s, f_r]``;
+        future_f_r: ``K x H x M x 3`` normalized reference forces of the predicted blocks
             (``K == B`` or ``B == 1``, as :func:`~pipeline.models.rollout.rollout`);
         ka: the admittance gain, see :func:`ka_tensor` (scalar, per axis, per sample);
-        returns ``K x H x M x 3`` normalised predicted displacements.
+        returns ``K x H x M x 3`` normalized predicted displacements.
     """
 
     def __init__(self, normalizer: Normalizer, dt: float) -> None:

@@ -78,7 +78,7 @@ class DampingResidualLSTM(LSTMDynamics):
 
     def prior(self, history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
         """The damping-law part: ``B x L x M x 9`` history, ``K x H x M x 3`` future f_r
-        (normalised) -> ``K x H x M x 3`` normalised Δp."""
+        (normalized) -> ``K x H x M x 3`` normalized Δp."""
         if history.shape[1] < 2:
             raise ValueError("lstm_dl: identifying Ka needs at least 2 history blocks (preprocess.history_blocks)")
         dt = float(self.dt)

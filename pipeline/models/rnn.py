@@ -3,7 +3,7 @@ connected tanh layers around 2 recurrent layers of 30 units.
 
 The six FC layers are split into an encoder (3 layers, 9M -> 9M -> 9M -> latent) and a
 decoder (3 layers, latent -> latent -> latent -> 3M, the last one linear because the
-normalised displacements are unbounded); the transition is ``nn.RNN`` (tanh) with 2
+normalized displacements are unbounded); the transition is ``nn.RNN`` (tanh) with 2
 layers of ``hidden_size`` units over the latent.  The groups ``encoder``, ``transition``
 and ``decoder`` are what the three training stages freeze and train (docs/models.md).
 """

@@ -44,7 +44,7 @@ def absolute_positions(dp: torch.Tensor, p_last: torch.Tensor) -> torch.Tensor:
     ``k``'s positions are ``p_last + Σ_{j<k} Δp_j[-1] + Δp_k``.
 
     Args:
-        dp: ``K x H x M x 3`` displacements in metres (denormalised).
+        dp: ``K x H x M x 3`` displacements in metres (denormalized).
         p_last: ``3`` or ``K x 3``, the last measured absolute position (metres).
 
     Returns:

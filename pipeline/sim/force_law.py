@@ -89,7 +89,7 @@ def stick_slip(
     anchor dragged behind the blade (so the friction opposes the path's direction).  When
     the spring force falls below ``mu_k N`` (the blade stopped or turned) it sticks again.
     The force depends on displacement, not on velocity, so the velocity-controlled loop
-    sees a spring, never an infinitely stiff regularised Coulomb law.
+    sees a spring, never an infinitely stiff regularized Coulomb law.
     Returns ``(f_y, f_z, sticking, anchor_y, anchor_z)``.
     """
     if normal <= 0.0:

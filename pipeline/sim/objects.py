@@ -41,7 +41,7 @@ def _ellipse_chord(s: np.ndarray, height: float, a: float, b: float) -> np.ndarr
     of an object of ``height``; ``s`` is the depth below the object's top."""
     if a <= 0 or b <= 0:
         return np.zeros_like(s)
-    zc = (s - 0.5 * height) / b  # normalised offset from the ellipse centre
+    zc = (s - 0.5 * height) / b  # normalized offset from the ellipse centre
     return np.where(np.abs(zc) < 1.0, 2.0 * a * np.sqrt(np.clip(1.0 - zc * zc, 0.0, None)), 0.0)
 
 

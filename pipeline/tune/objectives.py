@@ -7,7 +7,7 @@ space's budget + the trial's values, as ``dotted.key=value`` overrides through
 * ``train``: :func:`pipeline.models.train.train_variant` in a scratch directory, with the
   Lightning pruning callback reporting ``val_loss_h`` (the validation loss at
   H = ``train.horizon``, comparable across curriculum epochs) each epoch; the value is the
-  final validation MSE at H (normalised units).
+  final validation MSE at H (normalized units).
 * ``mpc``: :func:`pipeline.evaluation.closed_loop.run_closed_loop` with the trained
   ``models/<name>`` on the *seen* classes only; the value is the mean over closed-loop
   trials of the time to cut, a failed trial counting ``mpc.timeout_s x failure_penalty``.
@@ -57,7 +57,7 @@ def model_dir_for(root: Path, model: str) -> Path:
             f"{path}: no trained model; run `dvc repro train@{model}` first")
     stats = Path(root) / STATS_FILE
     if not stats.exists():
-        raise PrerequisiteError(f"{stats}: missing (the MPC normalises with it); run `dvc repro preprocess` first")
+        raise PrerequisiteError(f"{stats}: missing (the MPC normalizes with it); run `dvc repro preprocess` first")
     return path
 
 
@@ -71,7 +71,7 @@ def trial_params(trial: optuna.Trial, space: Space, root: Path, base: Params,
 
 def make_train_objective(space: Space, root: Path, base: Params, base_overrides: Sequence[str],
                          profiles: Sequence[str]) -> Callable[[optuna.Trial], float]:
-    """Validation MSE at H = ``train.horizon`` of variant ``space.model`` (minimise)."""
+    """Validation MSE at H = ``train.horizon`` of variant ``space.model`` (minimize)."""
     blocks = blocks_dir_for(root)  # before the heavy imports: a missing input fails fast
     from optuna_integration import PyTorchLightningPruningCallback
 
@@ -102,8 +102,8 @@ def closed_loop_score(results: Sequence[Any], timeout_s: float, failure_penalty:
 
     if not results:
         raise ValueError("closed loop: no trials ran")
-    penalised = [float(r.time_to_cut_s) if r.success else timeout_s * failure_penalty for r in results]
-    return {"score": sum(penalised) / len(penalised), **summarize(results)["overall"]}
+    penalized = [float(r.time_to_cut_s) if r.success else timeout_s * failure_penalty for r in results]
+    return {"score": sum(penalized) / len(penalized), **summarize(results)["overall"]}
 
 
 def seen_classes(params: Params) -> List[str]:
@@ -112,7 +112,7 @@ def seen_classes(params: Params) -> List[str]:
 
 def make_mpc_objective(space: Space, root: Path, base: Params, base_overrides: Sequence[str],
                        profiles: Sequence[str]) -> Callable[[optuna.Trial], float]:
-    """Closed-loop time to cut on seen classes with failures penalised (minimise)."""
+    """Closed-loop time to cut on seen classes with failures penalized (minimize)."""
     model_dir = model_dir_for(root, space.model)
     from pipeline.evaluation.closed_loop import run_closed_loop
     penalty = float(space.objective.get("failure_penalty", 2.0))
@@ -152,7 +152,7 @@ def replay_error(out: Dict[str, Any], real_travel_mm: float) -> float:
 
 def make_calibrate_objective(space: Space, root: Path, base: Params, base_overrides: Sequence[str],
                              profiles: Sequence[str]) -> Callable[[optuna.Trial], float]:
-    """Mean replay error of the class's recordings with the trial's material constants (minimise)."""
+    """Mean replay error of the class's recordings with the trial's material constants (minimize)."""
     from pipeline.data.trial import load_trial
     from pipeline.sim.env import CuttingEnv
     from pipeline.data.replay import compare, run_replay
