@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Callable, Dict, List, Optional, Sequence
@@ -88,7 +88,7 @@ class RankingStates:
         return cls(z(L, M, 9), z(3), z(), z(), z(), z(), z(K, H, 2), z(K), s, s, s, np.zeros(0, dtype=np.int64))
 
     def save(self, path: Path | str) -> None:
-        atomic_write_npz(path, {f.name: getattr(self, f.name) for f in fields(self)})
+        atomic_write_npz(path, asdict(self))
 
     @classmethod
     def load(cls, path: Path | str) -> "RankingStates":
