@@ -107,6 +107,7 @@ stages:
         - pipeline/models
         - pipeline/data/datasets.py
         - pipeline/data/blocks.py
+        - pipeline/data/normalize.py
         - data/blocks
       params:
         - models.${key}

@@ -9,7 +9,7 @@ from __future__ import annotations
 import io
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import TYPE_CHECKING, Optional, Sequence
 
 import matplotlib
 
@@ -18,7 +18,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipeline.atomic import atomic_write_bytes  # noqa: E402
-from pipeline.data.replay import Replay  # noqa: E402
+
+if TYPE_CHECKING:  # the report's figures need no simulator code
+    from pipeline.data.replay import Replay
 
 DPI = 120
 # no "Software" (matplotlib version) chunk: the image depends on the data only
