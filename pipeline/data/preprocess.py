@@ -44,9 +44,9 @@ from pipeline.atomic import atomic_write_json
 from pipeline.config import Params
 from pipeline.data.blocks import block_features
 from pipeline.data.datasets import SplitData, save_split
-from pipeline.seeding import stable_seed
 from pipeline.data.normalize import Normalizer
 from pipeline.data.trial import Trial, TrialFormatError, load_trial, trial_paths
+from pipeline.seeding import stable_seed
 
 log = logging.getLogger(__name__)
 

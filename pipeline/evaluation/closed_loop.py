@@ -51,11 +51,11 @@ from tqdm import tqdm
 
 from pipeline.atomic import atomic_write_json, atomic_write_text
 from pipeline.config import Params
-from pipeline.mpc.cost import cutting_cost
 from pipeline.control.damping import damping_command, reference_force
-from pipeline.seeding import stable_seed
 from pipeline.evaluation import sawing
 from pipeline.evaluation.animation import write_trial_gifs
+from pipeline.mpc.cost import cutting_cost
+from pipeline.seeding import stable_seed
 
 CONTROLLERS = ("mpc", "tracking", "oracle", "damping_law", "push")
 MODEL_CONTROLLERS = ("mpc", "damping_law")  # planners scored by a predictor: need data/blocks/stats.json

@@ -43,12 +43,12 @@ import torch
 
 from pipeline.atomic import atomic_write_npz
 from pipeline.config import Params
-from pipeline.mpc.cost import absolute_positions, cutting_cost
-from pipeline.mpc.controller import ModelScorer, MpcController
-from pipeline.mpc.planner import make_planner
-from pipeline.seeding import stable_seed
 from pipeline.data.normalize import Normalizer
 from pipeline.data.trial import Trial, load_trial, trial_paths
+from pipeline.mpc.controller import ModelScorer, MpcController
+from pipeline.mpc.cost import absolute_positions, cutting_cost
+from pipeline.mpc.planner import make_planner
+from pipeline.seeding import stable_seed
 
 log = logging.getLogger(__name__)
 ROLES = ("seen", "unseen")
