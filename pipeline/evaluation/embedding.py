@@ -1,6 +1,6 @@
 """The paper's Fig. 2: t-SNE of D1 = {p, f_s} vs D2 = {p, f_s, f_r} multi-step sequences.
 
-Both datasets are the *same* normalised blocks (the preprocess output, Eq. "block" and
+Both datasets are the *same* normalized blocks (the preprocess output, Eq. "block" and
 "relative displacement"); D1 drops the reference-force features.  A sample is a sequence
 of ``sequence_blocks`` consecutive blocks of one trial, flattened (``S x M x 6`` or
 ``S x M x 9`` -> one vector).  Default data as in the paper: ``trials`` training trials
@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from pipeline.config import EmbeddingConfig
 from pipeline.data.blocks import FEATURES
-from pipeline.data.collect import stable_seed
+from pipeline.seeding import stable_seed
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +126,7 @@ def plot_embeddings(emb: Dict[str, np.ndarray], labels: np.ndarray, scores: Dict
 
 
 def _merge(parts: Sequence) -> SimpleNamespace:
-    """Concatenate preprocess ``SplitData`` objects (blocks, offsets, per-trial labels)."""
+    """Concatenate ``SplitData`` (:mod:`pipeline.data.datasets`) objects (blocks, offsets, per-trial labels)."""
     starts, off = [np.zeros(1, dtype=np.int64)], 0
     for p in parts:
         starts.append(p.trial_start[1:] + off)
@@ -140,7 +140,7 @@ def _merge(parts: Sequence) -> SimpleNamespace:
 
 
 def embed_d1_d2(train, cfg: EmbeddingConfig, seed: int, plot_path: Path, others: Sequence = ()) -> Dict:
-    """t-SNE of D1 and D2 on the same sequences of ``train`` (a preprocess ``SplitData``).
+    """t-SNE of D1 and D2 on the same sequences of ``train`` (a ``SplitData`` (:mod:`pipeline.data.datasets`)).
 
     If the training split has fewer than two classes (e.g. recordings with one seen
     object) there is no class structure to compare, so the trials of ``others`` (the

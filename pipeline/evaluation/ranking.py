@@ -10,15 +10,15 @@ This metric asks exactly that, at decision states of the **test exploration tria
    uniform in ``[L, blocks - 1]``).  The simulator is brought to the state by replaying the
    trial's recorded commands from ``reset`` with the trial's seed and size (the replay is
    checked against the recorded positions).  At the state the planner's own candidate
-   sampling (:meth:`pipeline.control.planner.Planner.uniform`, ``mpc.n_candidates`` x
+   sampling (:meth:`pipeline.mpc.planner.Planner.uniform`, ``mpc.n_candidates`` x
    ``mpc.horizon``, seeded per state) draws the candidates, and the oracle's scoring
-   (:class:`pipeline.control.mpc.MpcController`'s simulator score with
-   :func:`pipeline.control.planner.score_in_simulator`: each candidate simulated for H blocks
-   from ``env.save_state()``, the realised positions priced by
-   :func:`pipeline.control.cost.cutting_cost`) gives the true costs.  Saved with the MPC's
+   (:class:`pipeline.mpc.controller.MpcController`'s simulator score with
+   :func:`pipeline.mpc.planner.score_in_simulator`: each candidate simulated for H blocks
+   from ``env.save_state()``, the realized positions priced by
+   :func:`pipeline.mpc.cost.cutting_cost`) gives the true costs.  Saved with the MPC's
    online history (:meth:`MpcController.history`) in ``data/ranking/states.npz``.
 2. *Score* (:func:`ranking_spearman`, in the evaluate stage): the model prices the same
-   candidates from the same history as the MPC does (:class:`pipeline.control.mpc.ModelScorer`:
+   candidates from the same history as the MPC does (:class:`pipeline.mpc.controller.ModelScorer`:
    rollout + the same cost); the Spearman rank correlation of its ``K`` costs with the
    simulator's, per state, averaged over the states of each role (``total``: all states).
    A candidate that made the simulated trial fail (torque stop) costs ``inf`` and ranks last.
@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Callable, Dict, List, Optional, Sequence
@@ -43,12 +43,12 @@ import torch
 
 from pipeline.atomic import atomic_write_npz
 from pipeline.config import Params
-from pipeline.control.cost import absolute_positions, cutting_cost
-from pipeline.control.mpc import ModelScorer, MpcController
-from pipeline.control.planner import make_planner
-from pipeline.data.collect import stable_seed
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 from pipeline.data.trial import Trial, load_trial, trial_paths
+from pipeline.mpc.controller import ModelScorer, MpcController
+from pipeline.mpc.cost import absolute_positions, cutting_cost
+from pipeline.mpc.planner import make_planner
+from pipeline.seeding import stable_seed
 
 log = logging.getLogger(__name__)
 ROLES = ("seen", "unseen")
@@ -88,7 +88,7 @@ class RankingStates:
         return cls(z(L, M, 9), z(3), z(), z(), z(), z(), z(K, H, 2), z(K), s, s, s, np.zeros(0, dtype=np.int64))
 
     def save(self, path: Path | str) -> None:
-        atomic_write_npz(path, {f.name: getattr(self, f.name) for f in fields(self)})
+        atomic_write_npz(path, asdict(self))
 
     @classmethod
     def load(cls, path: Path | str) -> "RankingStates":
@@ -218,7 +218,7 @@ Predictor = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 class PredictorScorer(ModelScorer):
     """The MPC's :class:`ModelScorer` with any predictor ``(history, future_f_r, ka) -> Δp̂``
-    (normalised) in place of the rollout: the damping law, or a learned model."""
+    (normalized) in place of the rollout: the damping law, or a learned model."""
 
     def __init__(self, predictor: Predictor, normalizer: Normalizer, params: Params, block_size: int) -> None:
         # ModelScorer only reads the model's block size

@@ -16,8 +16,8 @@ of the previous block up to step ``m - 1`` of this block:
     Δp_h[m] = dt * (u_{h-1}[M-1] + Σ_{j<m} u_h[j]),   u_h[j] = Ka (f_s_held[j] - f_r_h[j])
 
 with ``u_{-1}[M-1]`` the last history step's command (its measured ``f_s`` and applied
-``f_r``).  Computed in physical units (the :class:`~pipeline.data.normalise.Normalizer`
-undone and re-applied) and returned normalised, like the learned models.  It knows nothing of
+``f_r``).  Computed in physical units (the :class:`~pipeline.data.normalize.Normalizer`
+undone and re-applied) and returned normalized, like the learned models.  It knows nothing of
 the material: it is the baseline a learned model must beat, and the model of the
 damping-law MPC.
 """
@@ -29,7 +29,7 @@ from typing import Sequence, Union
 import torch
 
 from pipeline.data.blocks import FEATURES
-from pipeline.data.normalise import Normalizer
+from pipeline.data.normalize import Normalizer
 
 _DP, _FS, _FR = FEATURES["dp"], FEATURES["f_s"], FEATURES["f_r"]
 
@@ -90,18 +90,18 @@ def damping_law_dp(f_s_held: torch.Tensor, u_prev: torch.Tensor, f_r: torch.Tens
 
 
 class DampingLawPredictor:
-    """``predictor(history, future_f_r, ka) -> Δp̂``, normalised in and out.
+    """``predictor(history, future_f_r, ka) -> Δp̂``, normalized in and out.
 
     Args:
         normalizer: the training :class:`Normalizer` of the blocks.
         dt: control period (s), ``1 / sim.control_hz``.
 
     Call:
-        history: ``B x L x M x 9`` normalised blocks ``[Δp, f_s, f_r]``;
-        future_f_r: ``K x H x M x 3`` normalised reference forces of the predicted blocks
+        history: ``B x L x M x 9`` normalized blocks ``[Δp, f_s, f_r]``;
+        future_f_r: ``K x H x M x 3`` normalized reference forces of the predicted blocks
             (``K == B`` or ``B == 1``, as :func:`~pipeline.models.rollout.rollout`);
         ka: the admittance gain, see :func:`ka_tensor` (scalar, per axis, per sample);
-        returns ``K x H x M x 3`` normalised predicted displacements.
+        returns ``K x H x M x 3`` normalized predicted displacements.
     """
 
     def __init__(self, normalizer: Normalizer, dt: float) -> None:
