@@ -12,7 +12,7 @@ import pytest
 
 from pipeline.bench.repro import copy_project
 from pipeline.config import PROJECT_ROOT, write_profiled_params
-from pipeline.dvcgen import is_current
+from pipeline.dvcgen import code_deps, code_files, is_current
 
 TARGET = "evaluate@lstm_lr_c"
 
@@ -25,6 +25,28 @@ def _run(cmd, cwd, env):
 
 def test_dvc_yaml_lists_are_generated_from_params():
     assert is_current(PROJECT_ROOT), "dvc.yaml is stale: run python -m pipeline.dvcgen"
+
+
+def test_stage_code_deps_follow_the_imports(tmp_path):
+    """A stage depends on every module its script runs, however deep, and not on what is
+    imported only for type checking; a whole package collapses to its directory."""
+    files = code_files(PROJECT_ROOT, "stages/train.py")
+    assert {"stages/train.py", "pipeline/models/train.py", "pipeline/models/fused.py",  # train -> ensemble -> fused
+            "pipeline/data/datasets.py", "pipeline/errors.py"} <= files
+    assert not any(f.startswith("pipeline/sim/") for f in code_files(PROJECT_ROOT, "stages/report.py"))
+    # a toy project: a.py imports b inside a function and c only for type checking
+    pkg = tmp_path / "pipeline"
+    (pkg / "sub").mkdir(parents=True)
+    (tmp_path / "stages").mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "sub" / "b.py").write_text("X = 1\n")
+    (pkg / "c.py").write_text("Y = 2\n")
+    (pkg / "a.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pipeline.c import Y\n"
+                              "def f():\n    from pipeline.sub.b import X\n    return X\n")
+    (tmp_path / "stages" / "s.py").write_text("import pipeline.a\n")
+    assert code_deps(tmp_path, "stages/s.py") == ["stages/s.py", "pipeline/__init__.py", "pipeline/a.py",
+                                                  "pipeline/sub"]
 
 
 @pytest.mark.parametrize("source", ["trials", "recordings"])

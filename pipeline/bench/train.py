@@ -11,8 +11,9 @@ least disturbed by other processes); the overhead ratio is the median of adjacen
 
 ``--seeds N`` (default 3) then times :func:`train_seeds` of N seeds on the same data
 (variant ``lstm``, ``train.horizon`` epochs each, validation, DVCLive logging and process
-start-up included) with 1 worker and with ``train.workers``: the throughput is
-seeds x epochs x train windows per wall-clock second.
+start-up included) with 1 worker (the N seeds as one ensemble) and with ``train.workers``:
+the throughput is seeds x epochs x train windows per wall-clock second, and the cost is
+core-seconds (wall x workers) per seed-epoch, the figure to compare with one seed's epoch.
 """
 
 from __future__ import annotations
@@ -152,6 +153,7 @@ def _seeds_throughput(args: argparse.Namespace, blocks: Path, train_windows: int
             wall = time.perf_counter() - t
         out[f"seeds_wall_s_w{workers}"] = wall
         out[f"seed_windows_per_s_w{workers}"] = args.seeds * epochs * train_windows / wall
+        out[f"seed_epoch_s_w{workers}"] = wall * workers / (args.seeds * epochs)  # CPU-seconds per seed-epoch
     return out
 
 
@@ -166,5 +168,6 @@ def describe(r: Dict[str, Any]) -> str:
         f"  one variant at the paper's 60 epochs: ~{r['paper_training_min']:.1f} min",
         *([f"  {r['seeds']} seeds x {r['seed_epochs']} epochs (train_seeds, lstm, incl. validation, logging, start-up):"]
           + [f"    {w} worker(s): {r[f'seeds_wall_s_w{w}']:.1f} s wall = {r[f'seed_windows_per_s_w{w}']:.0f} "
-             f"seeds x windows/s" for w in sorted({1, r['workers']})] if r.get("seeds") else []),
+             f"seeds x windows/s, {r[f'seed_epoch_s_w{w}']:.2f} core-s per seed-epoch"
+             for w in sorted({1, r['workers']})] if r.get("seeds") else []),
     ])

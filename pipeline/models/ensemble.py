@@ -55,7 +55,7 @@ class SeedEnsemble(nn.Module):
             self.members_ = nn.ModuleList(members)
 
     def rollout(self, history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
-        """``history: E x B x L x M x 9``, ``future_f_r: E x B x H x M x 3`` (normalised, member
+        """``history: E x B x L x M x 9``, ``future_f_r: E x B x H x M x 3`` (normalized, member
         ``e`` on its own batch) -> ``E x B x H x M x 3`` predicted ``Δp̂``."""
         if not self.fused:
             self._check(history, future_f_r)

@@ -2,7 +2,7 @@
 one variant at once (a :class:`~pipeline.models.ensemble.SeedEnsemble` of ``E`` members).
 
 Loss: MSE between the rolled-out ``Δp̂`` and the measured ``Δp`` of the first ``horizon``
-future blocks, in normalised units, per member; the optimised loss is the members' sum, so
+future blocks, in normalized units, per member; the optimized loss is the members' sum, so
 each member gets the gradient of its own loss.  ``horizon`` is set each epoch by the
 :class:`~pipeline.models.curriculum.Curriculum` callback.  Validation rolls out to
 ``max_horizon`` (``train.horizon``) once and reports both the loss at the current horizon
@@ -30,7 +30,7 @@ Batch = Tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
 
 def multistep_loss(model: BlockDynamics, history: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
-    """MSE of ``rollout`` over all blocks of ``future`` (``B x H x M x 9``), normalised units."""
+    """MSE of ``rollout`` over all blocks of ``future`` (``B x H x M x 9``), normalized units."""
     pred = rollout(model, history, future[..., FEATURES["f_r"]])
     return torch.mean((pred - future[..., FEATURES["dp"]]) ** 2)
 
@@ -65,7 +65,7 @@ class DynamicsModule(pl.LightningModule):
     def configure_optimizers(self) -> torch.optim.Optimizer:
         # foreach: one multi-tensor update instead of a Python loop over the parameters.  Not
         # fused=True: it does not bump the parameters' versions (the rollout's cached inference
-        # weights would go stale), and its vectorised tail rounds a stacked member's entries
+        # weights would go stale), and its vectorized tail rounds a stacked member's entries
         # differently by their position, so the ensemble's grouping would change the files
         return torch.optim.Adam(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay, foreach=True)
 
@@ -73,7 +73,7 @@ class DynamicsModule(pl.LightningModule):
         history, future, _ = batch
         if history.dim() == 4:  # a single member's B x ... batch
             history, future = history.unsqueeze(0), future.unsqueeze(0)
-        # manual optimisation: the same zero_grad / backward / step as Lightning's automatic
+        # manual optimization: the same zero_grad / backward / step as Lightning's automatic
         # loop, without its closure and hook machinery (a third of a step at these sizes)
         opt = self.optimizers()
         opt.zero_grad()

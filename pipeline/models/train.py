@@ -304,7 +304,7 @@ def train_group(
     start = time.perf_counter()
     with quiet_lightning():
         members = []
-        for seed in seeds:  # each member initialised exactly as a single-seed run of its seed
+        for seed in seeds:  # each member initialized exactly as a single-seed run of its seed
             pl.seed_everything(seed, workers=True, verbose=False)
             model = build_model(cfg.arch, train_set.block_size, pairing="paper" if cfg.arch == "lstm_dl" else tc.pairing)
             if hasattr(model, "set_normalizer"):  # structured variants compute their prior in physical units
