@@ -234,7 +234,7 @@ mpc:
     eps: 0.005
   sampling:
     fy: [-15.0, 15.0]
-    fz: [0.0, 13.0]           # N: the most the arm holds at the torque limit (measured, docs/mpc.md "The force box")
+    fz: [0.0, 12.5]           # N: the most the arm holds at the torque limit (measured, docs/mpc.md "The force box")
     warm_start: true
     noise_std: [5.0, 5.0]
     per_block: false         # false: each candidate holds one f_r over the horizon (the paper's 25 inputs)

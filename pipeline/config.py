@@ -289,7 +289,7 @@ class SamplingConfig:
     """How candidate f_r sequences (Y, Z) are drawn."""
 
     fy: List[float] = _f(factory=lambda: [-15.0, 15.0], len=2)
-    fz: List[float] = _f(factory=lambda: [0.0, 13.0], len=2)  # N: the arm's measured capacity (docs/mpc.md)
+    fz: List[float] = _f(factory=lambda: [0.0, 12.5], len=2)  # N: the arm's measured capacity (docs/mpc.md)
     warm_start: bool = True  # include the shifted previous best plan as a candidate
     noise_std: List[float] = _f(factory=lambda: [5.0, 5.0], len=2, ge=0)  # for cem/mppi
     per_block: bool = False  # False: a candidate holds one f_r over the horizon; True: one per block
