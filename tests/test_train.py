@@ -89,6 +89,28 @@ def test_resume_matches_uninterrupted(tmp_path, blocks_dir, params):
         torch.testing.assert_close(va, vb, msg=k)
 
 
+def test_ensemble_resume_matches_uninterrupted(tmp_path, blocks_dir, params):
+    """Two seeds trained together, killed mid-run and resumed: the same files as one run."""
+    from pipeline.models.train import train_group
+
+    cache = tmp_path / "cache"
+
+    def dirs(tag):
+        return ({s: tmp_path / tag / f"m{s}" for s in (3, 1)}, {s: tmp_path / tag / f"live{s}" for s in (3, 1)})
+
+    full = train_group(params, "lstm_dl", blocks_dir, *dirs("full"), cache_dir=cache)
+    with pytest.raises(RuntimeError, match="killed"):
+        train_group(params, "lstm_dl", blocks_dir, *dirs("part"), callbacks=[Kill(1)], cache_dir=cache)
+    resumed = train_group(params, "lstm_dl", blocks_dir, *dirs("part"), cache_dir=cache)
+    assert all(resumed[s]["resumed"] for s in (3, 1)) and list(resumed) == [3, 1]
+    for s in (3, 1):
+        assert resumed[s]["curve"] == full[s]["curve"]
+        for name in ("model.pt", "curve.csv"):
+            assert (tmp_path / "part" / f"m{s}" / name).read_bytes() == (tmp_path / "full" / f"m{s}" / name).read_bytes()
+        assert read_curve(tmp_path / "part" / f"live{s}") == read_curve(tmp_path / "full" / f"live{s}")
+    assert full[3]["curve"] != full[1]["curve"]  # two different members
+
+
 def test_early_stop_keeps_the_checkpoint(tmp_path, blocks_dir, params):
     cache = tmp_path / "cache"
     with pytest.raises(TrainingInterrupted, match="epoch 1 of 3"):
