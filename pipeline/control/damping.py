@@ -13,8 +13,12 @@ All functions are numpy and broadcast over leading axes (``... x 3``); the diago
 
 from __future__ import annotations
 
+from typing import Sequence, Tuple
+
 import numpy as np
 from numpy.typing import ArrayLike
+
+Vec3 = Tuple[float, float, float]
 
 
 def damping_command(f_s: ArrayLike, f_r: ArrayLike, ka: ArrayLike) -> np.ndarray:
@@ -38,3 +42,18 @@ def reference_force(p: ArrayLike, p_d: ArrayLike, dp_d: ArrayLike, kp: ArrayLike
         raise ValueError(f"ka: the admittance gains must be > 0, got {ka}")
     e = np.asarray(p, dtype=float) - np.asarray(p_d, dtype=float)
     return (np.asarray(kp, dtype=float) * e - np.asarray(dp_d, dtype=float)) / ka
+
+
+def damping_command_xyz(f_s: Sequence[float], f_r: Sequence[float], ka: Sequence[float]) -> Vec3:
+    """:func:`damping_command` for one step on plain floats (``3`` each), the control loops'
+    fast path: the same operations in the same order, so the same numbers bit for bit."""
+    return ka[0] * (f_s[0] - f_r[0]), ka[1] * (f_s[1] - f_r[1]), ka[2] * (f_s[2] - f_r[2])
+
+
+def reference_force_xyz(p: Sequence[float], p_d: Sequence[float], dp_d: Sequence[float],
+                        kp: Sequence[float], ka: Sequence[float]) -> Vec3:
+    """:func:`reference_force` for one step on plain floats (``3`` each), bit-identical to it."""
+    if not (ka[0] > 0 and ka[1] > 0 and ka[2] > 0):
+        raise ValueError(f"ka: the admittance gains must be > 0, got {list(ka)}")
+    return ((kp[0] * (p[0] - p_d[0]) - dp_d[0]) / ka[0], (kp[1] * (p[1] - p_d[1]) - dp_d[1]) / ka[1],
+            (kp[2] * (p[2] - p_d[2]) - dp_d[2]) / ka[2])

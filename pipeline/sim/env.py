@@ -13,6 +13,7 @@ protective stop) and ``non_finite``; a failure is an outcome, never an exception
 from __future__ import annotations
 
 import math
+from operator import mul
 from dataclasses import dataclass
 from typing import Dict, Optional
 
@@ -29,7 +30,7 @@ from pipeline.sim.world import World
 GRAVITY = 9.81
 
 
-@dataclass
+@dataclass(slots=True)
 class Observation:
     """One control step's measurements: ``t`` (s), ``p`` (3,) knife edge (m, world),
     ``f_s`` (3,) measured force on the knife (N, world, tared), ``torque_ratio`` max
@@ -154,8 +155,7 @@ class CuttingEnv:
         robot = self.robot
         c = self.world.client
         states = pb.getJointStates(robot.body, robot.state_joints, c)
-        self._q = [s[0] for s in states[:7]]
-        self._torques = [s[3] for s in states[:7]]
+        self._q, _, _, self._torques = zip(*states[:7])
         self._reaction = states[7][2]
         self._edge = pb.getLinkState(robot.body, robot.knife_link, 1, 1, c)[4:7]  # = robot.edge_state()
 
@@ -190,8 +190,8 @@ class CuttingEnv:
         f = self.sensor.read(self._reaction, self._edge[1])
         ratio = 0.0
         if self._steps:
-            # max |tau| / limit over the arm joints
-            ratio = max(0.0, *(t * i if t >= 0.0 else -t * i for t, i in zip(self._torques, self.robot.inv_limits)))
+            # max |tau| / limit over the arm joints (abs(t * i) = t * i or -t * i exactly, i = 1 / limit > 0)
+            ratio = max(0.0, *map(abs, map(mul, self._torques, self.robot.inv_limits)))
         if self._steps and not self._done:
             # One sum is non-finite iff a term is (inf - inf gives nan, still non-finite).
             if not math.isfinite(p[0] + p[1] + p[2] + f[0] + f[1] + f[2] + ratio):

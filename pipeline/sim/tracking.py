@@ -14,7 +14,7 @@ from typing import Callable, Dict, Optional
 import numpy as np
 
 from pipeline.config import GainSet, Params, to_dict
-from pipeline.control.damping import damping_command, reference_force
+from pipeline.control.damping import damping_command_xyz, reference_force_xyz
 from pipeline.control.trajectory import SawingTrajectory
 from pipeline.data.trial import Trial
 from pipeline.sim.env import CuttingEnv, Observation
@@ -59,26 +59,35 @@ def run_reference_loop(
     recorded trial is clean data and the outcome says what happened), and the largest
     50 ms running mean of the torque ratio (the one-step spikes of a velocity jump are not a load).
     """
-    t = np.empty(n_max)
-    P, F, FR, PD = (np.empty((n_max, 3)) for _ in range(4))
+    T: list = []
+    P: list = []
+    F: list = []
+    FR: list = []
+    PD: list = []
+    ka3 = tuple(float(k) for k in np.broadcast_to(np.asarray(ka, dtype=float), (3,)))
     ratios = [0.0] * RATIO_WINDOW
     ratio_sum = max_sum = 0.0
     n = 0
+    step = env.step
     while True:
-        f_r, PD[n] = reference(obs, n)
-        t[n], P[n], F[n], FR[n] = obs.t, obs.p, obs.f_s, f_r
+        f_r, p_d = reference(obs, n)
+        T.append(obs.t)
+        P.append(obs.p)
+        F.append(obs.f_s)
+        FR.append(f_r)
+        PD.append(p_d)
         n += 1
         if on_step is not None:
             on_step(obs)
-        if obs.done:
+        if obs.done or n >= n_max:
             break
-        obs = env.step(damping_command(obs.f_s, f_r, ka))
+        obs = step(damping_command_xyz(obs.f_s.tolist(), f_r, ka3))
         ratio_sum += obs.torque_ratio - ratios[n % RATIO_WINDOW]
         ratios[n % RATIO_WINDOW] = obs.torque_ratio
         if ratio_sum > max_sum:
             max_sum = ratio_sum
     outcome = obs.outcome or "timeout"
-    t, P, F, FR, PD = t[:n], P[:n], F[:n], FR[:n], PD[:n]
+    t, P, F, FR, PD = np.array(T), np.array(P), np.array(F), np.array(FR, dtype=float), np.array(PD, dtype=float)
     bad = ~(np.isfinite(P).all(1) & np.isfinite(F).all(1) & np.isfinite(FR).all(1))
     if bad.any():
         k = int(np.argmax(bad))
@@ -113,13 +122,13 @@ def run_tracking_trial(
     try:
         obs = env.reset(class_name, cls, size, seed, timeout_s=timeout_s)
         traj = SawingTrajectory.from_gains(gains, obs.p, env.object_center_y, saw=saw)
-        kp = np.asarray(gains.kp, dtype=float)
-        ka = np.asarray(gains.ka, dtype=float)
+        kp = tuple(float(k) for k in np.broadcast_to(np.asarray(gains.kp, dtype=float), (3,)))
+        ka = tuple(float(k) for k in np.broadcast_to(np.asarray(gains.ka, dtype=float), (3,)))
 
         def reference(obs: Observation, n: int) -> tuple:
             x_d, y_d, z_d, dx_d, dy_d, dz_d = traj.at(obs.t)
-            p_d = np.array([x_d, y_d, z_d])
-            return reference_force(obs.p, p_d, (dx_d, dy_d, dz_d), kp, ka), p_d
+            p_d = (x_d, y_d, z_d)
+            return reference_force_xyz(obs.p.tolist(), p_d, (dx_d, dy_d, dz_d), kp, ka), p_d
 
         t, P, F, FR, PD, outcome, max_ratio = run_reference_loop(
             env, obs, reference, ka, int(round(env.timeout_s * params.sim.control_hz)) + 2, on_step)
