@@ -152,13 +152,13 @@ class Robot:
                                           self._zeros, self._zeros, self.client)
             J = np.array(jl + ja)  # 6 x 7
             A = J @ J.T
-            A.flat[::7] += DLS_DAMPING  # the diagonal
+            A.reshape(36)[::7] += DLS_DAMPING  # the diagonal (a view: A is contiguous)
             self._pinv = _solve(A, J).T  # 7 x 6, J^T A^-1 (A symmetric)
             self._refresh = JACOBIAN_REFRESH
         self._refresh -= 1
         wx, wy, wz = orientation_error(orientation, CUTTING_ORIENTATION)
         k = ORIENTATION_GAIN
-        return (self._pinv @ np.array((u[0], u[1], u[2], k * wx, k * wy, k * wz))).tolist()
+        return self._pinv.dot((u[0], u[1], u[2], k * wx, k * wy, k * wz)).tolist()
 
     def get_state(self) -> tuple:
         return (self._pinv, self._refresh)

@@ -42,11 +42,12 @@ class ForceSensor:
         self.tare = self.world_force(reaction, orientation)
 
     def read(self, reaction: Sequence[float], orientation: Sequence[float]) -> Tuple[float, float, float]:
-        fx, fy, fz = self.world_force(reaction, orientation)
-        t, g, s = self.tare, self.rng.gauss, self.noise_std
+        rx, ry, rz = rotate(orientation, reaction[:3])  # -(rx, ry, rz) = world_force(reaction, orientation)
+        t, s = self.tare, self.noise_std
         if s > 0.0:
-            return fx - t[0] + g(0.0, s), fy - t[1] + g(0.0, s), fz - t[2] + g(0.0, s)
-        return fx - t[0], fy - t[1], fz - t[2]
+            g = self.rng.gauss
+            return -rx - t[0] + g(0.0, s), -ry - t[1] + g(0.0, s), -rz - t[2] + g(0.0, s)
+        return -rx - t[0], -ry - t[1], -rz - t[2]
 
     def get_state(self) -> tuple:
         return (self.rng.getstate(), self.tare)
