@@ -30,14 +30,14 @@ the model predicts that lateral motion helps the cut term.
 
 from __future__ import annotations
 
-from typing import Dict
+from typing import Dict, Optional
 
 import torch
 
 from pipeline.config import CostConfig
 
 
-def absolute_positions(dp: torch.Tensor, p_last: torch.Tensor) -> torch.Tensor:
+def absolute_positions(dp: torch.Tensor, p_last: Optional[torch.Tensor]) -> torch.Tensor:
     """Absolute positions from relative block displacements (the block transform inverted).
 
     Block ``k``'s displacements are relative to block ``k-1``'s last position, so block
@@ -45,15 +45,18 @@ def absolute_positions(dp: torch.Tensor, p_last: torch.Tensor) -> torch.Tensor:
 
     Args:
         dp: ``K x H x M x 3`` displacements in metres (denormalised).
-        p_last: ``3`` or ``K x 3``, the last measured absolute position (metres).
+        p_last: ``3`` or ``K x 3``, the last measured absolute position (metres); ``None``:
+            positions relative to it (``p_last = 0``, one addition fewer on the MPC's path).
 
     Returns:
         ``K x H x M x 3`` absolute positions.
     """
     if dp.dim() != 4 or dp.shape[-1] != 3:
         raise ValueError(f"absolute_positions: dp must be K x H x M x 3, got {tuple(dp.shape)}")
-    offsets = torch.cumsum(dp[:, :, -1], dim=1) - dp[:, :, -1]  # K x H x 3: Σ_{j<k} Δp_j[-1]
-    base = p_last.reshape(-1, 1, 3).to(dp.dtype) + offsets  # K x H x 3
+    last = dp[:, :, -1]  # K x H x 3
+    base = torch.cumsum(last, dim=1) - last  # K x H x 3: Σ_{j<k} Δp_j[-1]
+    if p_last is not None:
+        base = p_last.reshape(-1, 1, 3).to(dp.dtype) + base
     return base.unsqueeze(2) + dp
 
 

@@ -72,12 +72,16 @@ class ModelScorer:
         std = torch.as_tensor(normalizer.std, dtype=torch.float32)
         self.dp_mean, self.dp_std = mean[_DP], std[_DP]  # 3
         self.fr_mean, self.fr_std = mean[_FR], std[_FR]  # 3
+        # float32 scalars: the X column's normalisation in the tensors' own arithmetic
+        self._fr_x_mean, self._fr_x_std = np.float32(self.fr_mean[0].item()), np.float32(self.fr_std[0].item())
+        self._fr_yz_mean, self._fr_yz_std = self.fr_mean[1:].clone(), self.fr_std[1:].clone()  # 2
         self._future: Optional[torch.Tensor] = None  # K x H x M x 3, reused between decisions
         self.history: Optional[torch.Tensor] = None  # 1 x L x M x 9 normalised
         self.p_last = torch.zeros(3)
         self.f_r_x = 0.0
         self.p_table = 0.0
         self.p_center = 0.0
+        self._last_y = self._last_z = 0.0  # p_last's Y and Z
 
     def set_decision(self, history: np.ndarray, p_last: np.ndarray, f_r_x: float) -> None:
         """history: ``L x M x 9`` physical blocks; p_last: ``3`` the last measured position
@@ -85,7 +89,9 @@ class ModelScorer:
         reference force held over the horizon."""
         self.history = torch.as_tensor(self.normalizer.normalize(history), dtype=torch.float32).unsqueeze(0)
         # positions relative to p_last keep float32 precise; the cost's targets move with them
-        self.p_last = torch.as_tensor(np.asarray(p_last, dtype=np.float64), dtype=torch.float64)
+        p_last = np.asarray(p_last, dtype=np.float64)
+        self.p_last = torch.as_tensor(p_last, dtype=torch.float64)
+        self._last_y, self._last_z = float(p_last[1]), float(p_last[2])
         self.f_r_x = float(f_r_x)
 
     def _rollout(self, history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
@@ -95,22 +101,21 @@ class ModelScorer:
         """``K x H x 2`` candidates (N) -> ``K x H x M x 3`` normalised reference forces."""
         K, H, _ = candidates.shape
         if self._future is None or self._future.shape[:2] != (K, H):
+            # one f_r per block, expanded over its M steps (the rollout uses that); views of
+            # its X and (Y, Z) columns, written in place every decision
             self._future = torch.empty(K, H, 1, 3)
-        f = self._future  # one f_r per block, expanded over its M steps (the rollout uses that)
-        f[..., 0] = (self.f_r_x - self.fr_mean[0]) / self.fr_std[0]
-        f[..., 0, 1:] = (candidates - self.fr_mean[1:]) / self.fr_std[1:]
-        return f.expand(K, H, self.M, 3)
+            self._future_x, self._future_yz = self._future[..., 0], self._future[..., 0, 1:]
+        self._future_x.fill_(float((np.float32(self.f_r_x) - self._fr_x_mean) / self._fr_x_std))
+        torch.sub(candidates, self._fr_yz_mean, out=self._future_yz).div_(self._fr_yz_std)
+        return self._future.expand(K, H, self.M, 3)
 
     def __call__(self, candidates: torch.Tensor) -> torch.Tensor:
         """``K x H x 2`` candidate forces (N) -> ``K`` costs."""
         with torch.inference_mode():
             dp = self.predict(self.history, self.future_forces(candidates))  # K x H x M x 3
             dp = dp * self.dp_std + self.dp_mean  # metres
-            p = absolute_positions(dp, torch.zeros(3))  # relative to p_last
-            origin = self.p_last
-            return cutting_cost(
-                p, candidates, self.p_table - float(origin[2]), self.p_center - float(origin[1]), self.cost_cfg
-            )
+            p = absolute_positions(dp, None)  # relative to p_last
+            return cutting_cost(p, candidates, self.p_table - self._last_z, self.p_center - self._last_y, self.cost_cfg)
 
 
 class MpcController:

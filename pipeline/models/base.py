@@ -103,6 +103,18 @@ class BlockDynamics(nn.Module):
         A state of batch 1 broadcasts against ``K``."""
         raise NotImplementedError
 
+    def fast_sequence(self, weights: Any, a: torch.Tensor, n: int,
+                      state: FastState) -> Tuple[torch.Tensor, FastState]:
+        """:meth:`fast_step` over ``n`` blocks in order: ``a: D x (n B)`` block-major (block
+        ``i``'s ``B`` columns at ``i B``) -> ``(u: E x B`` of the last block, the state after
+        it).  A subclass may regroup it (one product for every block where the recurrence
+        allows: the history's encoding)."""
+        B = a.shape[1] // n
+        u = a
+        for i in range(n):
+            u, state = self.fast_step(weights, a[:, i * B : (i + 1) * B], state)
+        return u, state
+
 
 def linear_params(layers: Sequence[nn.Linear]) -> List[Tuple[torch.Tensor, torch.Tensor]]:
     """``(W: out x in, b: out x 1)`` of each layer, detached, for feature-major ``addmm(b, W, x)``."""

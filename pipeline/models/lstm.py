@@ -85,17 +85,40 @@ class LSTMDynamics(BlockDynamics):
     def fast_step(self, weights, a: torch.Tensor, state: FastState) -> Tuple[torch.Tensor, FastState]:
         """``tanh`` then the stacked LSTM cells, feature-major (``a: 9M x K``, state ``H x B``):
         ``nn.LSTM``'s cell equations with the gates computed as ``W_ih x + W_hh h + b``."""
-        n = self.hidden_size
         x = torch.tanh(a)
         new: FastState = []
         for (w_ih, w_hh, b), (h, c) in zip(weights, state):
-            gates = torch.addmm(torch.addmm(b, w_hh, h), w_ih, x).view(4, n, -1)  # (i, f, o, g) x H x K
-            gates[:3].sigmoid_()
-            i, f, o, g = gates.unbind(0)
-            c = torch.mul(f, c).addcmul_(i, g.tanh_())
-            x = torch.tanh(c).mul_(o)
+            x, c = self._cell(torch.addmm(torch.addmm(b, w_hh, h), w_ih, x), c)
             new.append((x, c))
         return x, new
+
+    def fast_sequence(self, weights, a: torch.Tensor, n: int, state: FastState) -> Tuple[torch.Tensor, FastState]:
+        """:meth:`fast_step` over ``n`` blocks, layer by layer: a layer's input part of the
+        gates, ``W_ih x + b``, is one product for all ``n`` blocks (it does not depend on the
+        recurrence), so each block's step is only ``W_hh h`` and the cell."""
+        B = a.shape[1] // n
+        x = torch.tanh(a)  # D x (n B)
+        new: FastState = []
+        last = len(weights) - 1
+        for layer, ((w_ih, w_hh, b), (h, c)) in enumerate(zip(weights, state)):
+            pre = torch.addmm(b, w_ih, x)  # 4H x (n B): every block's input gates
+            hs = []
+            for i in range(n):
+                h, c = self._cell(torch.addmm(pre[:, i * B : (i + 1) * B], w_hh, h), c)
+                hs.append(h)
+            new.append((h, c))
+            if layer < last:
+                x = torch.cat(hs, dim=1)  # H x (n B): the next layer's input
+        return h, new
+
+    def _cell(self, gates: torch.Tensor, c: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The cell update from the pre-activation gates ``4H x K`` (rows (i, f, o, g)) and
+        the cell state ``c: H x K`` (or ``H x 1``) -> ``(h, c)``, each ``H x K``."""
+        gates = gates.view(4, self.hidden_size, -1)
+        gates[:3].sigmoid_()
+        i, f, o, g = gates.unbind(0)
+        c = torch.mul(f, c).addcmul_(i, g.tanh_())
+        return torch.tanh(c).mul_(o), c
 
     def sizes(self) -> Dict[str, Any]:
         return {"hidden_size": self.hidden_size, "num_layers": self.num_layers, "pairing": self.pairing}

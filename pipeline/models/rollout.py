@@ -221,9 +221,7 @@ def _encode_history(model: BlockDynamics, fw: "_FastWeights", history: torch.Ten
         blocks, n = torch.cat([history[:, :-1, :, :6], history[:, 1:, :, _FR]], dim=-1), L - 1  # B x (L-1) x M x 9
     x_t = blocks.transpose(0, 1).reshape(n * B, N_FEATURES * M).t()  # 9M x (n B), block-major
     a_all = torch.addmm(fw.b_first, fw.w_first, x_t)  # D x (n B)
-    state, u = model.fast_state(None, B), None
-    for i in range(n):
-        u, state = model.fast_step(fw.core, a_all[:, i * B : (i + 1) * B], state)
+    u, state = model.fast_sequence(fw.core, a_all, n, model.fast_state(None, B))
     result = (state, u if paper else None)
     if B == 1:
         _HISTORY = (fw, history, history.clone(), paper, result)
@@ -238,7 +236,6 @@ def _rollout_fast(model: BlockDynamics, history: torch.Tensor, future_f_r: torch
     paper = getattr(model, "pairing", "paper") == "paper"
     state, u_hist = _encode_history(model, fw, history, paper)
     last = history[:, -1]  # B x M x 9
-    dp_t = last[..., _DP].reshape(B, 3 * M).t()  # 3M x B
     fs_t = last[..., _FS].reshape(B, 3 * M).t()  # 3M x B: the held f_s
     held = torch.addmm(fw.b_in, fw.w_fs, fs_t)  # D x B: bias + W_dp b_out + W_fs f_s
     if future_f_r.stride(2) == 0:
@@ -259,6 +256,7 @@ def _rollout_fast(model: BlockDynamics, history: torch.Tensor, future_f_r: torch
             us.append(u)
     else:
         # block 0 is fed the measured Δp: W_dp Δp = W_dp (Δp - b_out) + W_dp b_out (in held)
+        dp_t = last[..., _DP].reshape(B, 3 * M).t()  # 3M x B
         a = torch.addmm(held + fw.w_dp @ (dp_t - fw.b_out.unsqueeze(1)), w_fr, fr_t[0])  # D x K
         us = []
         for h in range(H):
