@@ -69,6 +69,7 @@ class Planner:
         s = cfg.sampling
         self.lo = torch.tensor([s.fy[0], s.fz[0]], dtype=torch.float32)  # 2
         self.hi = torch.tensor([s.fy[1], s.fz[1]], dtype=torch.float32)  # 2
+        self.span = self.hi - self.lo  # 2
         self.noise_std = torch.tensor(s.noise_std, dtype=torch.float32)  # 2
         self.warm_start = s.warm_start
         self.draw_h = self.H if s.per_block else 1  # blocks drawn independently per candidate
@@ -98,7 +99,7 @@ class Planner:
     def uniform(self) -> torch.Tensor:
         """``K x H x 2`` candidates uniform in the box (written into the preallocated buffer)."""
         torch.rand(self.K, self.draw_h, 2, generator=self.generator, out=self._draw)
-        return self._buffer.copy_(self._draw.expand(self.K, self.H, 2)).mul_(self.hi - self.lo).add_(self.lo)
+        return self._buffer.copy_(self._draw.expand(self.K, self.H, 2)).mul_(self.span).add_(self.lo)
 
     def with_strokes(self, candidates: torch.Tensor) -> torch.Tensor:
         """Replace the last ``sampling.strokes`` of ``K x H x 2`` candidates by sawing strokes

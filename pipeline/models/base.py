@@ -104,12 +104,13 @@ class BlockDynamics(nn.Module):
         raise NotImplementedError
 
     def fast_sequence(self, weights: Any, a: torch.Tensor, n: int,
-                      state: FastState) -> Tuple[torch.Tensor, FastState]:
+                      state: Optional[FastState] = None) -> Tuple[torch.Tensor, FastState]:
         """:meth:`fast_step` over ``n`` blocks in order: ``a: D x (n B)`` block-major (block
-        ``i``'s ``B`` columns at ``i B``) -> ``(u: E x B`` of the last block, the state after
-        it).  A subclass may regroup it (one product for every block where the recurrence
-        allows: the history's encoding)."""
+        ``i``'s ``B`` columns at ``i B``), from ``state`` (``None``: the zero state) ->
+        ``(u: E x B`` of the last block, the state after it).  A subclass may regroup it
+        (one product for every block where the recurrence allows: the history's encoding)."""
         B = a.shape[1] // n
+        state = self.fast_state(None, B) if state is None else state
         u = a
         for i in range(n):
             u, state = self.fast_step(weights, a[:, i * B : (i + 1) * B], state)

@@ -92,32 +92,39 @@ class LSTMDynamics(BlockDynamics):
             new.append((x, c))
         return x, new
 
-    def fast_sequence(self, weights, a: torch.Tensor, n: int, state: FastState) -> Tuple[torch.Tensor, FastState]:
+    def fast_sequence(self, weights, a: torch.Tensor, n: int,
+                      state: Optional[FastState] = None) -> Tuple[torch.Tensor, FastState]:
         """:meth:`fast_step` over ``n`` blocks, layer by layer: a layer's input part of the
         gates, ``W_ih x + b``, is one product for all ``n`` blocks (it does not depend on the
-        recurrence), so each block's step is only ``W_hh h`` and the cell."""
+        recurrence), so each block's step is only ``W_hh h`` and the cell.  From the zero
+        state (``state=None``) the first block's ``W_hh h`` and ``f c`` vanish and are skipped."""
         B = a.shape[1] // n
         x = torch.tanh(a)  # D x (n B)
         new: FastState = []
         last = len(weights) - 1
-        for layer, ((w_ih, w_hh, b), (h, c)) in enumerate(zip(weights, state)):
+        for layer, (w_ih, w_hh, b) in enumerate(weights):
             pre = torch.addmm(b, w_ih, x)  # 4H x (n B): every block's input gates
             hs = []
             for i in range(n):
-                h, c = self._cell(torch.addmm(pre[:, i * B : (i + 1) * B], w_hh, h), c)
+                gates = pre[:, i * B : (i + 1) * B]
+                if state is None and i == 0:
+                    h, c = self._cell(gates, None)
+                else:
+                    h, c = self._cell(torch.addmm(gates, w_hh, h if i else state[layer][0]),
+                                      c if i else state[layer][1])
                 hs.append(h)
             new.append((h, c))
             if layer < last:
                 x = torch.cat(hs, dim=1)  # H x (n B): the next layer's input
         return h, new
 
-    def _cell(self, gates: torch.Tensor, c: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    def _cell(self, gates: torch.Tensor, c: Optional[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
         """The cell update from the pre-activation gates ``4H x K`` (rows (i, f, o, g)) and
-        the cell state ``c: H x K`` (or ``H x 1``) -> ``(h, c)``, each ``H x K``."""
-        gates = gates.view(4, self.hidden_size, -1)
-        gates[:3].sigmoid_()
-        i, f, o, g = gates.unbind(0)
-        c = torch.mul(f, c).addcmul_(i, g.tanh_())
+        the cell state ``c: H x K`` (or ``H x 1``; ``None``: zero) -> ``(h, c)``, each ``H x K``."""
+        n = self.hidden_size
+        gates[: 3 * n].sigmoid_()
+        i, f, o, g = gates.split(n)
+        c = torch.mul(i, g.tanh_()) if c is None else torch.mul(f, c).addcmul_(i, g.tanh_())
         return torch.tanh(c).mul_(o), c
 
     def sizes(self) -> Dict[str, Any]:

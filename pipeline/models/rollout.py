@@ -221,7 +221,7 @@ def _encode_history(model: BlockDynamics, fw: "_FastWeights", history: torch.Ten
         blocks, n = torch.cat([history[:, :-1, :, :6], history[:, 1:, :, _FR]], dim=-1), L - 1  # B x (L-1) x M x 9
     x_t = blocks.transpose(0, 1).reshape(n * B, N_FEATURES * M).t()  # 9M x (n B), block-major
     a_all = torch.addmm(fw.b_first, fw.w_first, x_t)  # D x (n B)
-    u, state = model.fast_sequence(fw.core, a_all, n, model.fast_state(None, B))
+    u, state = model.fast_sequence(fw.core, a_all, n)  # from the zero state
     result = (state, u if paper else None)
     if B == 1:
         _HISTORY = (fw, history, history.clone(), paper, result)
