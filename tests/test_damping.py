@@ -55,3 +55,19 @@ def test_no_sawing_when_disabled_or_zero_frequency():
         p_d, dp_d = traj(np.linspace(0, 3, 50))
         np.testing.assert_allclose(p_d[:, 1], 0.0)
         np.testing.assert_allclose(dp_d[:, 1], 0.0)
+
+
+def test_the_scalar_fast_paths_give_the_numpy_numbers_bit_for_bit():
+    from pipeline.control.damping import damping_command_xyz, reference_force_xyz
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        p, p_d, dp_d, f_s = (rng.normal(0, 1, 3) for _ in range(4))
+        kp, ka = rng.uniform(0, 5, 3), rng.uniform(1e-4, 1e-2, 3)
+        f_r = reference_force(p, p_d, dp_d, kp, ka)
+        fast = reference_force_xyz(p.tolist(), p_d.tolist(), dp_d.tolist(), kp.tolist(), ka.tolist())
+        np.testing.assert_array_equal(np.array(fast), f_r)
+        np.testing.assert_array_equal(np.array(damping_command_xyz(f_s.tolist(), fast, ka.tolist())),
+                                      damping_command(f_s, f_r, ka))
+    with pytest.raises(ValueError, match="ka"):
+        reference_force_xyz([0.0] * 3, [0.0] * 3, [0.0] * 3, [1.0] * 3, [0.0, 1.0, 1.0])

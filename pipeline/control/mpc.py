@@ -32,7 +32,7 @@ import torch
 
 from pipeline.config import Params
 from pipeline.control.cost import absolute_positions, cutting_cost
-from pipeline.control.damping import damping_command, reference_force
+from pipeline.control.damping import damping_command, damping_command_xyz, reference_force, reference_force_xyz
 from pipeline.control.planner import Plan, Planner, make_planner, score_in_simulator
 from pipeline.data.blocks import FEATURES, block_features
 from pipeline.data.normalise import Normalizer
@@ -151,6 +151,7 @@ class MpcController:
         self.p_table = 0.0
         self.p_center = 0.0
         self.current = np.zeros(2)  # f_r (Y, Z) of the block being applied
+        self._ka3, self._kp3 = tuple(self.ka.tolist()), tuple(self.kp.tolist())
 
     # ------------------------------------------------------------------ trial
     def reset(self, obs, p_table: float, p_center: float) -> None:
@@ -175,7 +176,7 @@ class MpcController:
         f_r[1:] = f_yz
         return f_r
 
-    def command(self, obs) -> np.ndarray:
+    def command(self, obs) -> tuple:
         """Record ``obs``, re-plan on a block boundary, return ``u`` (``3``, m/s)."""
         i = self.n
         if i >= self.p.shape[0]:
@@ -188,10 +189,14 @@ class MpcController:
             plan = self.decide()
             self.decision_s.append(time.perf_counter() - t0)
             self.current = plan.forces[0].numpy().astype(float)
-        f_r = self.reference(p, self.current)
+        # :meth:`reference` and the damping law on plain floats (the same numbers, bit for bit)
+        pl = p.tolist()
+        f_x = reference_force_xyz(pl, (self.p_x0, pl[1], pl[2]), (0.0, 0.0, 0.0), self._kp3, self._ka3)[0]
+        f_y, f_z = self.current.tolist()
+        f_r = (f_x, f_y, f_z)
         self.f_r[i] = f_r
         self.n = i + 1
-        return damping_command(f_s, f_r, self.ka)
+        return damping_command_xyz(f_s.tolist(), f_r, self._ka3)
 
     # ------------------------------------------------------------------ decision
     def history(self) -> tuple[np.ndarray, np.ndarray]:

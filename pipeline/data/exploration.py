@@ -30,7 +30,7 @@ from typing import Callable, List, Optional
 import numpy as np
 
 from pipeline.config import Params, to_dict
-from pipeline.control.damping import reference_force
+from pipeline.control.damping import reference_force_xyz
 from pipeline.data.trial import Trial
 
 STYLES = ("push", "saw", "random")
@@ -124,11 +124,13 @@ def run_exploration_trial(
         kp = np.array([params.mpc.kp_x, 0.0, 0.0])
         p_x0 = float(obs.p[0])
 
+        kp_t, ka_t, block_forces = tuple(kp.tolist()), tuple(ka3.tolist()), forces.tolist()
+
         def reference(obs, n: int) -> tuple:
-            p = np.asarray(obs.p, dtype=float)
-            f_r = reference_force(p, np.array([p_x0, p[1], p[2]]), np.zeros(3), kp, ka3)
-            f_r[1:] = forces[n // M]
-            return f_r, (p_x0, np.nan, np.nan)
+            p = obs.p.tolist()  # plain floats: reference_force's numbers, bit for bit
+            f_x = reference_force_xyz(p, (p_x0, p[1], p[2]), (0.0, 0.0, 0.0), kp_t, ka_t)[0]
+            f_y, f_z = block_forces[n // M]
+            return (f_x, f_y, f_z), (p_x0, np.nan, np.nan)
 
         t, P, F, FR, PD, outcome, max_ratio = run_reference_loop(env, obs, reference, ka3, n_max, on_step)
         gains = {"kp": kp.tolist(), "ka": ka3.tolist()}

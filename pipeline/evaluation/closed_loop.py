@@ -38,6 +38,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import multiprocessing as mp
 import sys
 import time
@@ -52,7 +53,7 @@ from tqdm import tqdm
 from pipeline.atomic import atomic_write_json, atomic_write_text
 from pipeline.config import Params
 from pipeline.control.cost import cutting_cost
-from pipeline.control.damping import damping_command, reference_force
+from pipeline.control.damping import damping_command_xyz, reference_force_xyz
 from pipeline.data.collect import stable_seed
 from pipeline.evaluation import sawing
 from pipeline.evaluation.animation import write_trial_gifs
@@ -165,26 +166,28 @@ class PushController:
     def __init__(self, ka: float, kp_x: float, force: float, p0: np.ndarray, max_steps: int) -> None:
         self.ka = np.full(3, float(ka))
         self.kp = np.array([float(kp_x), 0.0, 0.0])
+        self._ka3, self._kp3 = tuple(self.ka.tolist()), tuple(self.kp.tolist())
         self.force = float(force)
         self.p_x0 = float(p0[0])
         self.t = np.zeros(max_steps)
         self.p, self.f_s, self.f_r = (np.zeros((max_steps, 3)) for _ in range(3))
         self.n = 0
 
-    def record(self, obs) -> np.ndarray:
+    def record(self, obs) -> tuple:
         """Store ``obs`` and its reference force; returns ``f_r`` (``3``, N)."""
         i = self.n
         p = np.asarray(obs.p, dtype=float)
-        f_r = reference_force(p, np.array([self.p_x0, p[1], p[2]]), np.zeros(3), self.kp, self.ka)
-        f_r[1], f_r[2] = 0.0, self.force
+        pl = p.tolist()  # plain floats: the numpy functions' numbers, bit for bit
+        f_x = reference_force_xyz(pl, (self.p_x0, pl[1], pl[2]), (0.0, 0.0, 0.0), self._kp3, self._ka3)[0]
+        f_r = (f_x, 0.0, self.force)
         self.t[i], self.p[i], self.f_s[i], self.f_r[i] = float(obs.t), p, obs.f_s, f_r
         self.n = i + 1
         return f_r
 
-    def command(self, obs) -> np.ndarray:
+    def command(self, obs) -> tuple:
         """Record ``obs`` and return ``u = Ka (f_s - f_r)`` (``3``, m/s)."""
         f_r = self.record(obs)
-        return damping_command(obs.f_s, f_r, self.ka)
+        return damping_command_xyz(obs.f_s.tolist(), f_r, self._ka3)
 
 
 def _load_normalizer(stats_path: Optional[Path]):
@@ -316,7 +319,7 @@ class TrialRunner:
             if obs.done:
                 outcome = obs.outcome
                 break
-            if not (np.all(np.isfinite(obs.p)) and np.all(np.isfinite(obs.f_s))):
+            if not all(map(math.isfinite, obs.p.tolist() + obs.f_s.tolist())):
                 outcome = "non_finite"
                 break
             obs = env.step(ctrl.command(obs))

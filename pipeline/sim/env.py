@@ -13,8 +13,8 @@ protective stop) and ``non_finite``; a failure is an outcome, never an exception
 from __future__ import annotations
 
 import math
-from operator import mul
 from dataclasses import dataclass
+from operator import mul
 from typing import Dict, Optional
 
 import numpy as np
