@@ -123,7 +123,7 @@ class LSTMDynamics(BlockDynamics):
         the cell state ``c: H x K`` (or ``H x 1``; ``None``: zero) -> ``(h, c)``, each ``H x K``."""
         n = self.hidden_size
         gates[: 3 * n].sigmoid_()
-        i, f, o, g = gates.split(n)
+        i, f, o, g = gates.tensor_split(4)
         c = torch.mul(i, g.tanh_()) if c is None else torch.mul(f, c).addcmul_(i, g.tanh_())
         return torch.tanh(c).mul_(o), c
 
