@@ -85,3 +85,16 @@ def test_lean_step_gives_the_same_trial(name):
         np.testing.assert_array_equal(getattr(fast, key), getattr(ref, key), err_msg=key)
     assert fast.meta == ref.meta
     assert np.abs(fast.f_s[:, 2]).max() > 0.5  # the knife did cut (the force law was engaged)
+
+
+def test_gauss3_is_three_gauss_calls_bit_for_bit():
+    import random
+
+    from pipeline.sim.sensor import gauss3
+
+    a, b = random.Random(5), random.Random(5)
+    for k in range(1000):
+        if k == 500:  # from an odd position of the Box-Muller pairs too
+            a.gauss(0.0, 1.0), b.gauss(0.0, 1.0)
+        assert gauss3(a, 0.05) == tuple(b.gauss(0.0, 0.05) for _ in range(3))
+        assert a.getstate() == b.getstate()

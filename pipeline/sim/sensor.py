@@ -10,7 +10,10 @@ start (the knife's weight at rest) and Gaussian noise of ``sim.sensor_noise_n`` 
 from __future__ import annotations
 
 import random
+from math import cos as _cos, log as _log, pi, sin as _sin, sqrt as _sqrt
 from typing import Sequence, Tuple
+
+_TWOPI = 2.0 * pi
 
 
 def rotate(q: Sequence[float], v: Sequence[float]) -> Tuple[float, float, float]:
@@ -22,6 +25,26 @@ def rotate(q: Sequence[float], v: Sequence[float]) -> Tuple[float, float, float]
     ty = 2.0 * (z * vx - x * vz)
     tz = 2.0 * (x * vy - y * vx)
     return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx))
+
+
+def gauss3(rng: random.Random, sigma: float) -> Tuple[float, float, float]:
+    """Three draws ``rng.gauss(0.0, sigma)`` in one call: CPython's ``Random.gauss``
+    (Box-Muller pairs, the spare kept in ``rng.gauss_next``) inlined, so the numbers and the
+    generator's state are the same bit for bit (``tests/test_sim_fast_path.py``)."""
+    rand = rng.random
+    out = []
+    z = rng.gauss_next
+    for _ in range(3):
+        if z is None:
+            x2pi = rand() * _TWOPI
+            g2rad = _sqrt(-2.0 * _log(1.0 - rand()))
+            out.append(0.0 + _cos(x2pi) * g2rad * sigma)
+            z = _sin(x2pi) * g2rad
+        else:
+            out.append(0.0 + z * sigma)
+            z = None
+    rng.gauss_next = z
+    return out[0], out[1], out[2]
 
 
 class ForceSensor:
@@ -45,8 +68,8 @@ class ForceSensor:
         rx, ry, rz = rotate(orientation, reaction[:3])  # -(rx, ry, rz) = world_force(reaction, orientation)
         t, s = self.tare, self.noise_std
         if s > 0.0:
-            g = self.rng.gauss
-            return -rx - t[0] + g(0.0, s), -ry - t[1] + g(0.0, s), -rz - t[2] + g(0.0, s)
+            nx, ny, nz = gauss3(self.rng, s)
+            return -rx - t[0] + nx, -ry - t[1] + ny, -rz - t[2] + nz
         return -rx - t[0], -ry - t[1], -rz - t[2]
 
     def get_state(self) -> tuple:
