@@ -6,7 +6,9 @@ gains, sawing) on one core and measures its wall time (reset excluded, the env r
 number of physics steps.  ``realtime_factor`` = simulated time / wall time;
 ``ratio_to_bare_pybullet`` = trial wall time / bare stepping wall time.  ``--cpu-time``
 times both with the thread's CPU clock (on a shared, loaded machine the wall clock also
-counts the time other processes hold the core).
+counts the time other processes hold the core).  The trial and the bare stepping are timed
+in turn ``--repeats`` times (the same trial each time) and the fastest of each is
+reported, so that a load change on a shared machine hits both alike.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="params override")
     parser.add_argument("--cpu-time", action="store_true",
                         help="time with the thread's CPU clock instead of the wall clock (a shared, loaded machine)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="trial and bare stepping timed in turn this many times, the fastest of each kept")
 
 
 def run(args: argparse.Namespace) -> Dict[str, Any]:
@@ -38,22 +42,28 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     size = {k: float(np.mean(getattr(cls.size, k))) for k in ("width", "height", "length", "wall")}
     cpu = bool(getattr(args, "cpu_time", False))
     clock = time.thread_time if cpu else time.perf_counter
+    repeats = int(getattr(args, "repeats", 3))
+    if repeats < 1:
+        raise ValueError(f"--repeats: must be >= 1, got {repeats}")
+    wall = bare = float("inf")
     with CuttingEnv(params.sim) as env:
         run_tracking_trial(params, name, cls.gains.cls, size, 0, env=env, timeout_s=0.5)  # warm-up
-        t0 = clock()
-        trial = run_tracking_trial(params, name, cls.gains.cls, size, 0, env=env)
-        wall = clock() - t0
-        env.reset(name, cls, size, 0)
-        physics_steps = (len(trial) - 1) * int(params.sim.substeps)
         c = env.client
-        t0 = clock()
-        for _ in range(physics_steps):
-            pb.stepSimulation(physicsClientId=c)
-        bare = clock() - t0
+        for _ in range(repeats):
+            t0 = clock()
+            trial = run_tracking_trial(params, name, cls.gains.cls, size, 0, env=env)
+            wall = min(wall, clock() - t0)
+            env.reset(name, cls, size, 0)
+            physics_steps = (len(trial) - 1) * int(params.sim.substeps)
+            t0 = clock()
+            for _ in range(physics_steps):
+                pb.stepSimulation(physicsClientId=c)
+            bare = min(bare, clock() - t0)
     sim_time = float(trial.t[-1])
     return {
         "object": name,
         "clock": "thread_cpu" if cpu else "wall",
+        "repeats": repeats,
         "outcome": trial.meta["outcome"],
         "control_steps": len(trial) - 1,
         "physics_steps": physics_steps,
@@ -72,7 +82,7 @@ def describe(result: Dict[str, Any]) -> str:
     return "\n".join([
         f"tracking trial ({r['object']}, {r['outcome']}): {r['sim_time_s']:.1f} s simulated, "
         f"{r['control_steps']} control / {r['physics_steps']} physics steps",
-        f"  {r['clock']} {r['wall_time_s']:.2f} s -> {r['realtime_factor']:.1f}x real time "
+        f"  {r['clock']} {r['wall_time_s']:.2f} s (fastest of {r['repeats']}) -> {r['realtime_factor']:.1f}x real time "
         f"({r['us_per_control_step']:.0f} us per control step)",
         f"  bare pybullet stepping: {r['bare_wall_time_s']:.2f} s ({r['bare_realtime_factor']:.1f}x real time); "
         f"trial / bare = {r['ratio_to_bare_pybullet']:.2f}",
