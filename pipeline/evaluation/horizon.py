@@ -3,9 +3,9 @@ and Table II), and the constant-velocity baseline every learned model must beat.
 
 A *predictor* has the call signature of :func:`pipeline.models.rollout.rollout` with the
 model bound, plus the trials' gain: ``predictor(history, future_f_r, ka) -> dp_hat`` with
-``history`` ``B x L x M x 9`` normalised blocks, ``future_f_r`` ``B x H x M x 3`` normalised
+``history`` ``B x L x M x 9`` normalized blocks, ``future_f_r`` ``B x H x M x 3`` normalized
 reference forces, ``ka`` ``B x 3`` the windows' trial Ka and ``dp_hat`` ``B x H x M x 3``
-normalised predicted displacements.  A learned model is :func:`model_predictor` (the
+normalized predicted displacements.  A learned model is :func:`model_predictor` (the
 rollout; it ignores ``ka``); the baselines are :func:`const_velocity` and the damping law
 (:class:`pipeline.models.damping_law.DampingLawPredictor` with each trial's Ka).  One
 evaluation function serves all.
@@ -19,7 +19,7 @@ controller's feedback scores well on tracking and badly on exploration windows.
 Error definition (``horizon_error: per block`` in every metrics file):
 
 * The error is computed on the *relative displacements* of the blocks (the model's target),
-  denormalised with the training :class:`~pipeline.data.normalise.Normalizer` and expressed
+  denormalized with the training :class:`~pipeline.data.normalize.Normalizer` and expressed
   in mm^2.
 * ``MSE(h)`` is **per block**, not cumulative: the mean over windows and the M x 3 entries of
   the h-th predicted block of a recursive rollout of ``max_horizon`` blocks.  All horizons use
@@ -51,8 +51,8 @@ from tqdm import tqdm
 from pipeline.atomic import atomic_write_text
 from pipeline.config import Params
 from pipeline.data.blocks import FEATURES
-from pipeline.data.datasets import BlocksFormatError, BlockWindows, load_blocks_file
-from pipeline.data.normalise import Normalizer
+from pipeline.data.datasets import BlocksFormatError, BlockWindows, load_split
+from pipeline.data.normalize import Normalizer
 from pipeline.models.damping_law import DampingLawPredictor
 from pipeline.models.io import list_seeds, load_model
 from pipeline.models.rollout import rollout  # the one multi-step prediction
@@ -79,9 +79,9 @@ def const_velocity(history: torch.Tensor, future_f_r: torch.Tensor, ka: Optional
     """Constant-velocity extrapolation: every future block repeats the displacements of the
     last history block (the knife keeps moving as it just did, whatever the reference force).
 
-    history ``B x L x M x 9`` and future_f_r ``B x H x M x 3`` (normalised) ->
-    ``B x H x M x 3`` normalised displacements.  Repeating in normalised units equals
-    repeating in physical units: the normalisation is affine per feature.
+    history ``B x L x M x 9`` and future_f_r ``B x H x M x 3`` (normalized) ->
+    ``B x H x M x 3`` normalized displacements.  Repeating in normalized units equals
+    repeating in physical units: the normalization is affine per feature.
     """
     last_dp = history[:, -1:, :, FEATURES["dp"]]  # B x 1 x M x 3
     horizon = future_f_r.shape[1]
@@ -115,20 +115,21 @@ def damping_law_predictor(normalizer: Normalizer, dt: float) -> Predictor:
 
 
 # --------------------------------------------------------------------------- split files
-def check_split(path: Path | str) -> Path:
+def check_split(path: Path | str) -> int:
     """Fail early, naming the file, if a ``data/blocks/<split>.npz`` is missing or malformed
-    (the shared format check of :func:`load_blocks_file`, with every array evaluation reads)."""
+    (:func:`~pipeline.data.datasets.load_split`, with every array evaluation reads); returns
+    the file's block size ``M``."""
     try:
-        load_blocks_file(path, SPLIT_ARRAYS)
+        return int(load_split(path, SPLIT_ARRAYS).blocks.shape[1])
     except BlocksFormatError as exc:
         raise EvaluationError(str(exc)) from exc
-    return Path(path)
 
 
-def _trial_roles(split_npz: Path | str) -> np.ndarray:
-    """``trial_role (NT,)`` of a split as strings."""
-    with np.load(split_npz, allow_pickle=False) as z:
-        return z["trial_role"].astype(str)
+def _window_roles(windows: BlockWindows) -> np.ndarray:
+    """``(NW,)`` role (seen | unseen) of each window's trial."""
+    if windows.role is None:
+        raise EvaluationError(f"{windows.path}: missing trial_role (re-run the preprocess stage)")
+    return windows.role
 
 
 # --------------------------------------------------------------------------- the error
@@ -143,9 +144,9 @@ def window_errors(
     Each batch of windows (:class:`pipeline.data.datasets.BlockWindows`) gives the predictor
     the ``B x L x M x 9`` history, the future ``B x H x M x 3`` reference forces and the
     windows' trial Ka ``B x 3``; its ``B x H x M x 3`` prediction is compared with the true
-    displacements after denormalisation.  Returns ``(NW, H, 3)`` float64 in mm^2.
+    displacements after denormalization.  Returns ``(NW, H, 3)`` float64 in mm^2.
     """
-    # denormalising a difference only scales it: (a*s + m) - (b*s + m) = (a - b)*s
+    # denormalizing a difference only scales it: (a*s + m) - (b*s + m) = (a - b)*s
     scale = torch.as_tensor(normalizer.std[FEATURES["dp"]], dtype=torch.float64)
     out = np.empty((len(windows), windows.horizon, 3), dtype=np.float64)
     with torch.inference_mode():
@@ -213,7 +214,7 @@ def test_mse(
     seen-class trials, unseen-class trials and all of them (pooled): ``{seen, unseen, total}``.
     A role without a window (no trial, or none long enough) is ``None``."""
     windows = _windows(split_npz, history, horizon)
-    roles = _trial_roles(split_npz)[windows.trial.numpy()]  # (NW,) role of each window
+    roles = _window_roles(windows)
     errors = window_errors(predictor, windows, normalizer, batch_size).sum(axis=2)  # NW x H
     per_window = errors.mean(axis=1) / (windows.block_size * 3)  # every window has H x M x 3 entries
     out: Dict[str, Optional[float]] = {}
@@ -238,7 +239,7 @@ def regime_table(
     regime ``tracking`` | ``exploration``, role ``seen`` | ``unseen`` | ``total``; None
     without a window), on the windows of ``L + horizon`` blocks (see the module docstring)."""
     windows = _windows(split_npz, history, horizon)
-    roles = _trial_roles(split_npz)[windows.trial.numpy()]
+    roles = _window_roles(windows)
     regimes = windows.regime
     errors = window_errors(predictor, windows, normalizer, batch_size)  # NW x H x 3
     M = windows.block_size
@@ -306,7 +307,7 @@ def _nested_mean_std(values: Sequence[Any]) -> tuple[Any, Any]:
     return _round(m), _round(sd)
 
 
-def summarise(
+def summarize(
     per_seed_horizon: Dict[int, np.ndarray],
     per_seed_test: Dict[int, Dict[str, Optional[float]]],
     test_horizon: int,
@@ -416,11 +417,11 @@ def evaluate_variant(
         )
     stats = blocks_dir / "stats.json"
     if not stats.exists():
-        raise EvaluationError(f"{stats}: normaliser statistics not found (run the preprocess stage)")
-    val_npz, test_npz = check_split(blocks_dir / "val.npz"), check_split(blocks_dir / "test.npz")
+        raise EvaluationError(f"{stats}: normalizer statistics not found (run the preprocess stage)")
+    val_npz, test_npz = blocks_dir / "val.npz", blocks_dir / "test.npz"
+    block_size = check_split(val_npz)
+    check_split(test_npz)
     normalizer = Normalizer.load(stats)
-    with np.load(val_npz, allow_pickle=False) as z:
-        block_size = int(z["blocks"].shape[1])
     if block_size != params.preprocess.block_size:
         raise EvaluationError(
             f"{val_npz}: blocks of {block_size} steps but preprocess.block_size is "
@@ -472,7 +473,7 @@ def evaluate_variant(
 
             per_seed_ranking[seed] = ranking_spearman(predictor, states, normalizer, params)
 
-    metrics, rows = summarise(per_seed_horizon, per_seed_test, ev.test_horizon, block_s,
+    metrics, rows = summarize(per_seed_horizon, per_seed_test, ev.test_horizon, block_s,
                               per_seed_curves, per_seed_tables, per_seed_ranking or None)
     if name in BASELINES:
         metrics["seeds"] = []  # deterministic: no training seed
