@@ -1,9 +1,9 @@
 """MPC decision latency on one core: ours (25 x 5 and 1000 x 5) against pytorch_mppi.
 
-One decision = normalise the online history, score ``K`` candidate reference-force
+One decision = normalize the online history, score ``K`` candidate reference-force
 sequences of ``H = 5`` blocks in one batch through the shared rollout and the Appendix
 cost, pick the plan.  The model is the paper's LSTM architecture with **random weights**
-(latency does not depend on the weights) and a fixed synthetic normalisation; the history
+(latency does not depend on the weights) and a fixed synthetic normalization; the history
 is a random ``L x M x 9`` block sequence.  ``torch.set_num_threads(1)``.
 
 The peer is ``pytorch_mppi.MPPI`` with the same model and the same cost: its dynamics
@@ -81,7 +81,7 @@ def _interleaved_median_ms(fns: Dict[str, Callable[[], object]], repeats: int, w
 
 class PeerDynamics:
     """pytorch_mppi adaptor: state ``K x 6M`` = [block positions M x 3 (m, relative to
-    ``p_last``), normalised Δp M x 3]; the model's recurrent state lives here, reset at
+    ``p_last``), normalized Δp M x 3]; the model's recurrent state lives here, reset at
     ``t == 0`` from the history encoded once (the rollout's pairing of block ``i`` with
     block ``i+1``'s reference force)."""
 
@@ -89,7 +89,7 @@ class PeerDynamics:
         self.model, self.scorer, self.K = model, scorer, K
         self.M = scorer.M
         dp_, fs_, fr_ = FEATURES["dp"], FEATURES["f_s"], FEATURES["f_r"]
-        h = scorer.history  # 1 x L x M x 9 normalised
+        h = scorer.history  # 1 x L x M x 9 normalized
         self.last_dp = h[:, -1, :, dp_]  # 1 x M x 3
         self.f_s = h[:, -1, :, fs_].expand(K, self.M, 3)
         L = h.shape[1]

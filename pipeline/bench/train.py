@@ -1,6 +1,6 @@
 """Training speed: seconds per epoch at the paper's data size, Lightning vs a plain loop.
 
-Synthetic normalised blocks of the paper's size (~210k train steps = ~21k blocks of M = 10
+Synthetic normalized blocks of the paper's size (~210k train steps = ~21k blocks of M = 10
 in 34 trials, ~9k validation blocks in 15 trials) are written to a temporary directory and
 read through the real :class:`BlockWindows` / :func:`window_loader`.  The Lightning figure
 is the real training path (:class:`DynamicsModule` + :class:`Curriculum` +

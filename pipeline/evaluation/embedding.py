@@ -101,7 +101,7 @@ def silhouette(points: np.ndarray, labels: np.ndarray) -> float:
 
 def plot_embeddings(emb: Dict[str, np.ndarray], labels: np.ndarray, scores: Dict[str, float],
                     path: Path) -> None:
-    """Side-by-side scatter plots of the D1 and D2 embeddings, coloured by class."""
+    """Side-by-side scatter plots of the D1 and D2 embeddings, colored by class."""
     import matplotlib
 
     matplotlib.use("Agg")

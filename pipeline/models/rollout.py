@@ -55,20 +55,20 @@ _DP, _FS, _FR = FEATURES["dp"], FEATURES["f_s"], FEATURES["f_r"]
 
 
 def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
-    """Predict ``H`` blocks of normalised displacements recursively.
+    """Predict ``H`` blocks of normalized displacements recursively.
 
     Args:
         model: a :class:`BlockDynamics` (any arch), in the caller's grad mode
             (works under ``torch.inference_mode()`` / ``torch.no_grad()``).
-        history: ``B x L x M x 9`` normalised blocks ``[Δp, f_s, f_r]``, ``L >= 1``.
+        history: ``B x L x M x 9`` normalized blocks ``[Δp, f_s, f_r]``, ``L >= 1``.
             ``B`` may be 1 and is then broadcast against the ``K`` of ``future_f_r``
             (the history is run once, its recurrent state shared by the K candidates).
-        future_f_r: ``K x H x M x 3`` normalised reference forces of the predicted blocks
+        future_f_r: ``K x H x M x 3`` normalized reference forces of the predicted blocks
             (``K == B`` or ``B == 1``); when it is a ``K x H x 1 x 3`` tensor expanded
             over M (stride 0, a force held over each block) the fast path uses that.
 
     Returns:
-        ``K x H x M x 3`` normalised predicted displacements ``Δp̂`` of the H blocks.
+        ``K x H x M x 3`` normalized predicted displacements ``Δp̂`` of the H blocks.
     """
     if history.dim() != 4 or history.shape[-1] != 9:
         raise ValueError(f"rollout: history must be B x L x M x 9, got {tuple(history.shape)}")
@@ -168,7 +168,7 @@ def _weights_key(params: List[torch.Tensor]) -> Optional[Tuple[Any, ...]]:
 
 
 def _fast_weights(model: BlockDynamics) -> _FastWeights:
-    """The model's regrouped weights, rebuilt when a parameter changed (an optimiser step,
+    """The model's regrouped weights, rebuilt when a parameter changed (an optimizer step,
     ``load_state_dict``)."""
     cached = _WEIGHTS.get(model)
     if cached is not None:

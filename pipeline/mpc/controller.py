@@ -3,7 +3,7 @@
 Every ``M`` steps (one block, 50 ms) the controller re-plans: it builds the online history
 of the last ``L`` measured blocks with the shared block transform
 (:func:`pipeline.data.blocks.block_features` on the measured ``p``, ``f_s`` and the applied
-``f_r``), normalises it with the training statistics, and lets the planner score ``K``
+``f_r``), normalizes it with the training statistics, and lets the planner score ``K``
 candidate reference-force sequences (``K x H x 2``, Y and Z) in one batch through the
 shared :func:`pipeline.models.rollout.rollout` and :func:`pipeline.mpc.cost.cutting_cost`.
 The first block of the best plan is applied at the control rate through the damping law
@@ -19,7 +19,7 @@ first reading, ``f_r = 0``); the decision at ``t = 0`` sees only that block.
 
 The decision path is lean: ``torch.inference_mode()``, the history is one ``1 x L x M x 9``
 tensor encoded once by the rollout and broadcast to the ``K`` candidates, and the
-normalised future-force tensor ``K x H x M x 3`` is preallocated and filled in place.
+normalized future-force tensor ``K x H x M x 3`` is preallocated and filled in place.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from pipeline.models.rollout import rollout
 _DP, _FR = FEATURES["dp"], FEATURES["f_r"]
 
 # rollout's signature without the model: (1 x L x M x 9 history, K x H x M x 3 future f_r),
-# both normalised -> K x H x M x 3 normalised predicted displacements
+# both normalized -> K x H x M x 3 normalized predicted displacements
 Predictor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
@@ -51,8 +51,8 @@ class ModelScorer:
 
     The prediction is the learned ``model``'s :func:`rollout`, or any ``predictor`` with
     rollout's signature (:data:`Predictor`, e.g. the damping-law model).  Holds everything
-    that stays fixed during a trial (model, normalisation as tensors, cost settings) and,
-    per decision, the normalised history and the last position.
+    that stays fixed during a trial (model, normalization as tensors, cost settings) and,
+    per decision, the normalized history and the last position.
     """
 
     def __init__(self, model: Optional[BlockDynamics], normalizer: Normalizer, params: Params,
@@ -72,11 +72,11 @@ class ModelScorer:
         std = torch.as_tensor(normalizer.std, dtype=torch.float32)
         self.dp_mean, self.dp_std = mean[_DP], std[_DP]  # 3
         self.fr_mean, self.fr_std = mean[_FR], std[_FR]  # 3
-        # float32 scalars: the X column's normalisation in the tensors' own arithmetic
+        # float32 scalars: the X column's normalization in the tensors' own arithmetic
         self._fr_x_mean, self._fr_x_std = np.float32(self.fr_mean[0].item()), np.float32(self.fr_std[0].item())
         self._fr_yz_mean, self._fr_yz_std = self.fr_mean[1:].clone(), self.fr_std[1:].clone()  # 2
         self._future: Optional[torch.Tensor] = None  # K x H x M x 3, reused between decisions
-        self.history: Optional[torch.Tensor] = None  # 1 x L x M x 9 normalised
+        self.history: Optional[torch.Tensor] = None  # 1 x L x M x 9 normalized
         self.p_last = torch.zeros(3)
         self.f_r_x = 0.0
         self.p_table = 0.0
@@ -98,7 +98,7 @@ class ModelScorer:
         return rollout(self.model, history, future_f_r)
 
     def future_forces(self, candidates: torch.Tensor) -> torch.Tensor:
-        """``K x H x 2`` candidates (N) -> ``K x H x M x 3`` normalised reference forces."""
+        """``K x H x 2`` candidates (N) -> ``K x H x M x 3`` normalized reference forces."""
         K, H, _ = candidates.shape
         if self._future is None or self._future.shape[:2] != (K, H):
             # one f_r per block, expanded over its M steps (the rollout uses that); views of

@@ -115,7 +115,7 @@ class CrossSection:
 
 
 # ----------------------------------------------------------------------------- bodies
-_COLOURS = {"cylinder": (0.35, 0.6, 0.25, 1.0), "box": (0.9, 0.8, 0.5, 1.0), "shell": (0.85, 0.15, 0.1, 1.0)}
+_COLORS = {"cylinder": (0.35, 0.6, 0.25, 1.0), "box": (0.9, 0.8, 0.5, 1.0), "shell": (0.85, 0.15, 0.1, 1.0)}
 
 
 def _prism_mesh(width: float, height: float, length: float, n: int = 24) -> tuple[list, list]:
@@ -144,13 +144,13 @@ def create_object_body(client: int, shape: str, size: Dict[str, float], center: 
     import pybullet as pb
 
     w, h, l = float(size["width"]), float(size["height"]), float(size["length"])
-    colour = _COLOURS.get(shape, (0.6, 0.6, 0.6, 1.0))
+    color = _COLORS.get(shape, (0.6, 0.6, 0.6, 1.0))
     if shape == "box":
-        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[0.5 * l, 0.5 * w, 0.5 * h], rgbaColor=colour,
+        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[0.5 * l, 0.5 * w, 0.5 * h], rgbaColor=color,
                                    physicsClientId=client)
     else:
         verts, idx = _prism_mesh(w, h, l)
-        vis = pb.createVisualShape(pb.GEOM_MESH, vertices=verts, indices=idx, rgbaColor=colour,
+        vis = pb.createVisualShape(pb.GEOM_MESH, vertices=verts, indices=idx, rgbaColor=color,
                                    physicsClientId=client)
     return pb.createMultiBody(baseMass=0.0, baseVisualShapeIndex=vis, basePosition=list(center),
                               physicsClientId=client)
