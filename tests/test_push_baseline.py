@@ -12,7 +12,8 @@ def test_push_forces_add_the_top_of_the_fz_box():
     params = load_params(PROJECT_ROOT, profiles=["test"], overrides=["mpc.push.forces=[4.0, 8.0]",
                                                                        "mpc.sampling.fz=[0.0, 18.0]"])
     assert push_forces(params) == [4.0, 8.0, 18.0]
-    assert push_forces(load_params(PROJECT_ROOT)) == [4.0, 8.0, 12.0, 13.0, 16.0, 20.0]  # 13 = the top of the f_z box
+    top = load_params(PROJECT_ROOT).mpc.sampling.fz[1]
+    assert push_forces(load_params(PROJECT_ROOT)) == sorted({4.0, 8.0, 12.0, 16.0, 20.0, top})  # with the top of the f_z box
 
 
 def test_push_stage_writes_the_ladder(tmp_path):
