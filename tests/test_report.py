@@ -278,3 +278,41 @@ def test_stiff_and_soft_classes_are_validated():
         load_params(PROJECT_ROOT, profiles=["test"], overrides=["report.stiff_classes=[durian]"])
     with pytest.raises(ParamsError, match="report.soft_classes"):
         load_params(PROJECT_ROOT, profiles=["test"], overrides=["report.soft_classes=[eggplant]"])
+
+
+def test_paper_claims_are_computed_from_the_files(tmp_path, params):
+    """The claims table follows the numbers: make LSTM-lr-c the best everywhere and the
+    curves monotone, then break each claim and see its verdict flip."""
+    make_run(tmp_path, np.random.default_rng(3), skip_eval=())
+    names = ["rnn", "lstm", "lstm_c", "lstm_lr_c", "const_velocity"]
+
+    def set_mse(name, value, curve=None):
+        path = tmp_path / "metrics" / "evaluate" / f"{name}.json"
+        m = json.loads(path.read_text())
+        m["test_mse_mm2"] = {r: {ro: {"h1": value, "h5": 2 * value} for ro in ("seen", "unseen", "total")}
+                             for r in ("tracking", "exploration")}
+        if curve is not None:
+            m["val_mse_by_horizon_mm2"] = curve
+        path.write_text(json.dumps(m))
+
+    for i, name in enumerate(names):  # lstm_lr_c 0.4 is the best variant, constant velocity 0.9 the worst
+        set_mse(name, {"lstm_lr_c": 0.4, "const_velocity": 0.9}.get(name, 0.5 + 0.01 * i), [0.1, 0.2, 0.3])
+
+    def verdicts():
+        return {claim: ok for claim, ok, _ in rp.claim_checks(rp.load_run(params, tmp_path))}
+
+    v = verdicts()
+    assert v["LSTM-lr-c predicts best of the paper's variants (Table II)"] is True
+    assert v["The paper's variants predict better than Constant velocity"] is True
+    assert v["The validation error grows with the horizon (Fig. 3)"] is True
+    assert v["D2 separates the classes (silhouette > 0) and better than D1 (Fig. 2)"] is True  # -0.05 / 0.31
+    assert v["The paper's variants predict better than Damping law"] is None  # no damping-law file
+    set_mse("lstm", 0.3, [0.2, 0.1, 0.3])  # LSTM now best, and its curve dips
+    set_mse("const_velocity", 0.35)  # beats every variant but LSTM
+    v = verdicts()
+    assert v["LSTM-lr-c predicts best of the paper's variants (Table II)"] is False
+    assert v["The validation error grows with the horizon (Fig. 3)"] is False
+    assert v["The paper's variants predict better than Constant velocity"] is False
+    md = rp.write_report(params, tmp_path, "reports").read_text()
+    assert "## The paper's claims in this run" in md and "**does not reproduce**" in md
+    assert "better in 8 of 32" in md  # LSTM's 8 cells only

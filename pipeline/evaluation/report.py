@@ -45,6 +45,8 @@ DAMPING_BASELINE = ("damping_law", "Damping law (baseline)")
 REGIMES = ("tracking", "exploration")
 RANKING_ROLES = ("seen", "unseen", "total")
 MPC_BASELINE = ("tracking", "Tracking controller (baseline)")
+PAPER_VARIANTS = ("rnn", "lstm", "lstm_c", "lstm_lr_c")  # the paper's Table II; others are ours
+PAPER_BEST = "lstm_lr_c"  # the paper's best predictor
 MPC_EXTRA = (("damping_law", "Damping-law MPC (no learning)"), ("oracle", "Oracle (simulator-scored planner)"))
 PUSH_FILE = ("push", "Best constant push (per class)")
 PACKAGES = ("torch", "lightning", "pybullet", "dvc", "optuna")
@@ -697,6 +699,79 @@ def _sawing_section(params: Params, run: RunFiles, out_dir: Path) -> List[str]:
     return lines
 
 
+def _mse(v: Variant, regime: str, role: str, h: str) -> Optional[float]:
+    cell = ((v.evaluate or {}).get("test_mse_mm2", {}).get(regime, {}).get(role, {}) or {}).get(h)
+    return None if cell is None else float(cell)
+
+
+def claim_checks(run: RunFiles) -> List[Tuple[str, Optional[bool], str]]:
+    """The paper's claims that this run can test, each ``(claim, reproduces, evidence)``
+    computed from the run's files (None: the files needed are missing)."""
+    paper = [v for v in run.variants if v.name in PAPER_VARIANTS and v.evaluate is not None]
+    cells = [(r, ro, h) for r in REGIMES for ro in ("seen", "unseen") for h in ("h1", "h5")]
+    cells = [c for c in cells if paper and all(_mse(v, *c) is not None for v in paper)]
+    out: List[Tuple[str, Optional[bool], str]] = []
+    # Table II: LSTM-lr-c is the best predictor
+    best = {c: min(paper, key=lambda v: _mse(v, *c)) for c in cells}
+    lost = [f"{'/'.join(c)}: {best[c].label}" for c in cells if best[c].name != PAPER_BEST]
+    out.append(("LSTM-lr-c predicts best of the paper's variants (Table II)",
+                None if not cells else not lost,
+                "best in every cell" if cells and not lost else "; ".join(lost) or "no test MSE per regime"))
+    # the learned models beat the baselines
+    for base in (run.eval_baseline, run.damping_baseline):
+        if base is None:
+            continue
+        claim = f"The paper's variants predict better than {base.label.replace(' (baseline)', '')}"
+        if base.evaluate is None or not cells:
+            out.append((claim, None, "not run"))
+            continue
+        won = {v.label: [c for c in cells if _mse(v, *c) < _mse(base, *c)] for v in paper}
+        n_won = sum(len(w) for w in won.values())
+        detail = "; ".join(f"{label} {len(w)} of {len(cells)}" + (f" ({', '.join('/'.join(c) for c in w)})"
+                                                                  if 0 < len(w) < len(cells) else "")
+                           for label, w in won.items())
+        out.append((claim, n_won == len(paper) * len(cells),
+                    f"better in {n_won} of {len(paper) * len(cells)} (variant, regime/role/horizon) cells: {detail}"))
+    # Fig. 3: the error grows with the horizon
+    dips = []
+    for v in run.variants:
+        curve = (v.evaluate or {}).get("val_mse_by_horizon_mm2")
+        if curve:
+            dips += [f"{v.label} h{i + 1} {fmt(curve[i])} > h{i + 2} {fmt(curve[i + 1])}"
+                     for i in range(len(curve) - 1) if curve[i + 1] < curve[i]]
+    out.append(("The validation error grows with the horizon (Fig. 3)",
+                None if not any((v.evaluate or {}).get("val_mse_by_horizon_mm2") for v in run.variants) else not dips,
+                "; ".join(dips) or "monotone for every variant"))
+    # Fig. 2: D2 = {p, f_s, f_r} separates the classes better than D1 = {p, f_s}
+    emb = run.embedding or {}
+    d1, d2 = emb.get("d1_silhouette"), emb.get("d2_silhouette")
+    out.append(("D2 separates the classes (silhouette > 0) and better than D1 (Fig. 2)",
+                None if d1 is None or d2 is None else bool(d2 > max(d1, 0.0)),
+                "not run" if d1 is None or d2 is None else f"silhouette D1 {fmt(d1)}, D2 {fmt(d2)}"))
+    # Table I: the learned MPC cuts faster than the tracking controller
+    track = (run.mpc_baseline.mpc or {}).get("overall", {}).get("time_to_cut_s")
+    for v in run.variants:
+        if v.name != PAPER_BEST:
+            continue
+        t = (v.mpc or {}).get("overall", {}).get("time_to_cut_s")
+        out.append(("The MPC with LSTM-lr-c cuts faster than the tracking controller (Table I)",
+                    None if t is None or track is None else bool(t < track),
+                    "not run" if t is None or track is None else f"{fmt(t)} s against {fmt(track)} s"))
+    return out
+
+
+def _claims_section(run: RunFiles) -> List[str]:
+    checks = claim_checks(run)
+    if all(ok is None for _, ok, _ in checks):
+        return ["## The paper's claims in this run", "", f"metrics: {NOT_RUN}", ""]
+    rows = [(claim, {True: "reproduces", False: "**does not reproduce**", None: NOT_RUN}[ok], evidence)
+            for claim, ok, evidence in checks]
+    return ["## The paper's claims in this run", "",
+            "Each row is computed from this run's files (test MSE per regime, role and horizon; the "
+            "validation MSE by horizon; the embedding; the closed loop).", "",
+            *table(("Claim", "verdict", "evidence"), rows), ""]
+
+
 # --------------------------------------------------------------------------- the report
 def write_report(params: Params, root: Path | str = ".", out_dir: Path | str = "reports") -> Path:
     """Write ``reports/`` from the run's files under ``root``; returns the markdown path."""
@@ -713,6 +788,7 @@ def write_report(params: Params, root: Path | str = ".", out_dir: Path | str = "
              f"inputs that do not exist are marked \"{NOT_RUN}\".", ""]
     # the paper's order: embedding (Fig. 2), MSE vs horizon (Fig. 3), test MSE (Table II),
     # closed loop (Table I, Fig. 4)
+    lines += _claims_section(run)
     lines += _embedding_section(run, out_dir)
     lines += _horizon_section(run, out_dir)
     lines += _prediction_section(run)
