@@ -101,6 +101,10 @@ def test_member_state_round_trip_and_param_groups():
     assert sum(len(v) for v in groups.values()) == len(list(ens.parameters()))
     with pytest.raises(ValueError, match="same arch and sizes"):
         SeedEnsemble([build_model("lstm", M), build_model("lstm", M + 1)])
+    a, b = build_model("lstm_dl", M), build_model("lstm_dl", M)
+    b.feature_std.fill_(2.0)  # a member trained on other statistics
+    with pytest.raises(ValueError, match="buffers"):
+        SeedEnsemble([a, b])
 
 
 def test_ensemble_batches_are_each_seeds_own_shuffle():

@@ -42,6 +42,11 @@ class SeedEnsemble(nn.Module):
         if len(sizes) != 1:
             raise ValueError("SeedEnsemble: the models must have the same arch and sizes")
         self.size = len(members)
+        buffers = [dict(m.named_buffers()) for m in members]
+        if any(b.keys() != buffers[0].keys() or any(not torch.equal(b[k], buffers[0][k]) for k in b)
+               for b in buffers[1:]):
+            # the fused rollout computes a prior once, with the first member's buffers
+            raise ValueError("SeedEnsemble: the models' buffers (e.g. the training statistics) differ")
         self.layout = layout_of(members[0])
         self.fused = self.layout is not None
         if self.fused:
