@@ -762,14 +762,17 @@ def claim_checks(run: RunFiles) -> List[Tuple[str, Optional[bool], str]]:
 
 def _claims_section(run: RunFiles) -> List[str]:
     checks = claim_checks(run)
-    if all(ok is None for _, ok, _ in checks):
-        return ["## The paper's claims in this run", "", f"metrics: {NOT_RUN}", ""]
-    rows = [(claim, {True: "reproduces", False: "**does not reproduce**", None: NOT_RUN}[ok], evidence)
-            for claim, ok, evidence in checks]
-    return ["## The paper's claims in this run", "",
-            "Each row is computed from this run's files (test MSE per regime, role and horizon; the "
-            "validation MSE by horizon; the embedding; the closed loop).", "",
-            *table(("Claim", "verdict", "evidence"), rows), ""]
+    rows = [(claim, "reproduces" if ok else "**does not reproduce**", evidence)
+            for claim, ok, evidence in checks if ok is not None]
+    untested = [claim for claim, ok, _ in checks if ok is None]
+    lines = ["## The paper's claims in this run", ""]
+    if rows:
+        lines += ["Each row is computed from this run's files (test MSE per regime, role and horizon; the "
+                  "validation MSE by horizon; the embedding; the closed loop).", "",
+                  *table(("Claim", "verdict", "evidence"), rows), ""]
+    if untested:  # the files a claim needs are missing (their sections say which)
+        lines += [f"Not testable with this run's files: {'; '.join(untested)}.", ""]
+    return lines
 
 
 # --------------------------------------------------------------------------- the report
