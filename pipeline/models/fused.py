@@ -34,7 +34,7 @@ The values and gradients equal autograd's through :func:`rollout` to float round
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Tuple
 
 import torch
 from torch import nn
