@@ -32,9 +32,11 @@ pytestmark = pytest.mark.slow
 # (name, condition on (root, output so far) that says the stage is mid-work)
 KILL_POINTS: List[tuple] = [
     ("collect", lambda root, out: (root / "data" / "trials" / "banana" / "train_000.npz").exists()),
-    ("train", lambda root, out: re.search(r"^\w+ seed 0 epoch 1/", out, re.M) is not None),
-    ("mpc", lambda root, out: re.search(r"Running stage 'mpc@\w+'", out) is not None
-     and re.search(r"\[1/\d+\] mpc ", out) is not None),
+    # a first epoch's checkpoint of the first variant (the progress bars are tqdm's, not lines)
+    ("train", lambda root, out: any((root / ".cache" / "train").glob("*/*/last.ckpt"))),
+    # a first closed-loop trial's result line after a learned variant's mpc stage started
+    ("mpc", lambda root, out: (m := re.search(r"Running stage 'mpc@\w+'", out)) is not None
+     and re.search(r"^\w+ \w+ #\d+: \w+ after ", out[m.end():], re.M) is not None),
 ]
 
 
