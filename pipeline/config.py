@@ -11,7 +11,6 @@ checks them all; cross-key rules (split totals, horizons vs. data) are in ``_che
 from __future__ import annotations
 
 import dataclasses
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
