@@ -130,6 +130,35 @@ def test_damping_law_baseline_on_exact_damping_data(blocks):
         ev.damping_law_predictor(norm, DT)(hist, fut[..., 6:9], torch.full((len(windows), 3), float("nan")))
 
 
+def test_lagged_damping_law_integrates_the_previous_blocks_force(blocks):
+    """The information-matched baseline of the paper pairing: block h integrates block h-1's
+    f_r (the last history block's for h = 1), checked against the hand-written step loop; the
+    first predicted block does not depend on its own f_r, as the paper pairing's models."""
+    norm = Normalizer.load(blocks / "stats.json")
+    windows = BlockWindows(blocks / "test.npz", 5, 3, regimes=["exploration"])
+    hist, fut, _ = windows.batch(torch.arange(len(windows)))
+    lagged = ev.lagged_damping_law_predictor(norm, DT)
+    pred = lagged(hist, fut[..., 6:9], windows.ka)
+    i = 0
+    f_s = norm.denormalize(hist[i, -1, :, 3:6].double().numpy(), "f_s")
+    f_r_last = norm.denormalize(hist[i, -1, :, 6:9].double().numpy(), "f_r")
+    f_r = np.concatenate([f_r_last[None], norm.denormalize(fut[i, :2, :, 6:9].double().numpy(), "f_r")])
+    u = KA * (f_s[-1] - f_r_last[-1])
+    expect = np.zeros((3, M, 3))
+    for h in range(3):
+        acc = u.copy()
+        for m in range(M):
+            expect[h, m] = acc * DT
+            acc = acc + KA * (f_s[m] - f_r[h, m])
+        u = KA * (f_s[-1] - f_r[h, -1])
+    np.testing.assert_allclose(norm.denormalize(pred[i].double().numpy(), "dp"), expect, rtol=1e-4, atol=1e-9)
+    other = fut[..., 6:9].clone()
+    other[:, 0] += 1.0  # another force over the first predicted block
+    assert torch.equal(lagged(hist, other, windows.ka)[:, 0], pred[:, 0])
+    assert not torch.equal(ev.damping_law_predictor(norm, DT)(hist, other, windows.ka)[:, 0],
+                           ev.damping_law_predictor(norm, DT)(hist, fut[..., 6:9], windows.ka)[:, 0])
+
+
 # --------------------------------------------------------------------------- ranking
 def test_spearman_ties_inf_and_constant():
     assert spearman(np.array([1.0, 2.0, 3.0]), np.array([10.0, 20.0, 30.0])) == pytest.approx(1.0)

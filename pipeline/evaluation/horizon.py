@@ -7,8 +7,9 @@ model bound, plus the trials' gain: ``predictor(history, future_f_r, ka) -> dp_h
 reference forces, ``ka`` ``B x 3`` the windows' trial Ka and ``dp_hat`` ``B x H x M x 3``
 normalized predicted displacements.  A learned model is :func:`model_predictor` (the
 rollout; it ignores ``ka``); the baselines are :func:`const_velocity` and the damping law
-(:class:`pipeline.models.damping_law.DampingLawPredictor` with each trial's Ka).  One
-evaluation function serves all.
+(:class:`pipeline.models.damping_law.DampingLawPredictor` with each trial's Ka), also with the
+reference forces one block late (:func:`lagged_damping_law_predictor`, the ``paper``
+pairing's information).  One evaluation function serves all.
 
 Regimes: every metric is also given per regime of the trials (``trial_regime`` of the
 blocks): ``tracking`` (the paper's tracking controller, whose ``f_r`` is feedback of the
@@ -60,7 +61,7 @@ from pipeline.models.rollout import rollout  # the one multi-step prediction
 # m^2 -> mm^2
 MM2_PER_M2 = 1.0e6
 UNIT = "mm^2"
-BASELINES = ("const_velocity", "damping_law")
+BASELINES = ("const_velocity", "damping_law", "damping_law_lagged")
 ROLES = ("seen", "unseen")
 REGIMES = ("tracking", "exploration")
 SPLIT_ARRAYS = ("blocks", "trial_start", "trial_id", "trial_class", "trial_role")
@@ -110,6 +111,22 @@ def damping_law_predictor(normalizer: Normalizer, dt: float) -> Predictor:
             raise EvaluationError("damping_law: a window's trial has no Ka (trial_ka NaN in the blocks file; "
                                   "re-run preprocess on trials whose meta has gains.ka or ka)")
         return law(history, future_f_r, ka)
+
+    return predict
+
+
+def lagged_damping_law_predictor(normalizer: Normalizer, dt: float) -> Predictor:
+    """The damping law given only the reference forces the ``paper`` pairing gives a model
+    (:mod:`pipeline.models.rollout`): predicted block ``h`` integrates the f_r of block
+    ``h - 1`` (the last history block's for ``h = 1``), not its own.  The information
+    -matched physics prior of the paper's variants: the gap between it and
+    :func:`damping_law_predictor` is what the one block of f_r the pairing withholds is worth."""
+    law = damping_law_predictor(normalizer, dt)
+
+    def predict(history: torch.Tensor, future_f_r: torch.Tensor, ka: Optional[torch.Tensor] = None) -> torch.Tensor:
+        lagged = torch.cat([history[:, -1:, :, FEATURES["f_r"]].expand(future_f_r.shape[0], 1, -1, -1),
+                            future_f_r[:, :-1]], dim=1)  # K x H x M x 3
+        return law(history, lagged, ka)
 
     return predict
 
@@ -445,6 +462,8 @@ def evaluate_variant(
         predictors: Dict[int, Predictor] = {-1: const_velocity}
     elif name == "damping_law":
         predictors = {-1: damping_law_predictor(normalizer, step_s)}
+    elif name == "damping_law_lagged":
+        predictors = {-1: lagged_damping_law_predictor(normalizer, step_s)}
     else:
         predictors = {}
         for seed, d in _seed_dirs(params, name, models_dir).items():

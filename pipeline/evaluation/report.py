@@ -42,6 +42,8 @@ NOT_RUN = "not run"
 MISSING_VALUE = "n/a"  # the file exists but holds no value (e.g. no unseen trials)
 EVAL_BASELINE = ("const_velocity", "Constant velocity (baseline)")
 DAMPING_BASELINE = ("damping_law", "Damping law (baseline)")
+# the law given what the paper pairing gives a model: block h integrates block h-1's f_r
+LAGGED_BASELINE = ("damping_law_lagged", "Damping law with f_r one block late (baseline)")
 REGIMES = ("tracking", "exploration")
 RANKING_ROLES = ("seen", "unseen", "total")
 MPC_BASELINE = ("tracking", "Tracking controller (baseline)")
@@ -179,6 +181,7 @@ class RunFiles:
     blocks_meta: Optional[dict]
     test_horizon: Optional[int] = None
     damping_baseline: Optional[Variant] = None
+    lagged_baseline: Optional[Variant] = None
     mpc_extra: List[Variant] = None  # type: ignore[assignment]  # damping-law MPC, oracle
     push: Optional[dict] = None  # metrics/mpc/push.json
     gifs: Dict[Tuple[str, str], Path] = field(default_factory=dict)  # (model, class) -> plots/mpc/<model>/<class>.gif
@@ -242,13 +245,14 @@ def load_run(params: Params, root: Path | str) -> RunFiles:
               for c in params.report.sawing_classes if (root / "plots" / "mpc" / v.name / f"{c}.gif").exists()},
     )
     run.damping_baseline = variant(*DAMPING_BASELINE, baseline=True)
-    run.test_horizon = _test_horizon(variants + [eval_baseline, run.damping_baseline])
+    run.lagged_baseline = variant(*LAGGED_BASELINE, baseline=True)
+    run.test_horizon = _test_horizon(variants + [eval_baseline, run.damping_baseline, run.lagged_baseline])
     return run
 
 
 def _eval_rows(run: RunFiles) -> List[Variant]:
     """The learned variants and the prediction baselines, in table order."""
-    return run.variants + [run.eval_baseline] + ([run.damping_baseline] if run.damping_baseline else [])
+    return run.variants + [run.eval_baseline] + [b for b in (run.damping_baseline, run.lagged_baseline) if b]
 
 
 def package_versions() -> Dict[str, str]:
@@ -718,7 +722,7 @@ def claim_checks(run: RunFiles) -> List[Tuple[str, Optional[bool], str]]:
                 None if not cells else not lost,
                 "best in every cell" if cells and not lost else "; ".join(lost) or "no test MSE per regime"))
     # the learned models beat the baselines
-    for base in (run.eval_baseline, run.damping_baseline):
+    for base in (run.eval_baseline, run.damping_baseline, run.lagged_baseline):
         if base is None:
             continue
         claim = f"The paper's variants predict better than {base.label.replace(' (baseline)', '')}"
