@@ -187,6 +187,13 @@ models:                      # one train/evaluate/mpc stage per variant; the pap
     arch: lstm_dl
     lr: 2.0e-4               # LSTM's row of the paper's table (same schedule: H = 5 throughout)
     weight_decay: 3.0e-4
+  lstm_next:                 # beyond the paper: the paper's LSTM given the force of the predicted block (the MPC's
+    label: LSTM-next         # candidate), learnt where that force is exogenous: the exploration trials only
+    arch: lstm
+    lr: 2.0e-4               # LSTM's row of the paper's table (same schedule: H = 5 throughout)
+    weight_decay: 3.0e-4
+    pairing: next            # v_k = f_r_{k+1}: the force applied over the predicted block
+    regimes: [exploration]   # on tracking trials f_r_{k+1} is feedback of the predicted positions (a leak)
 
 train:
   seeds: [0, 1, 2]           # every variant trained and evaluated per seed: tables show mean ± std; the MPC uses the first

@@ -5,3 +5,5 @@ collect:
 train:
   pairing: paper
   early_stopping: false
+models:
+  lstm_next: null            # it learns from exploration trials only, which the paper's protocol does not have

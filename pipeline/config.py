@@ -216,6 +216,11 @@ class ModelConfig:
     gamma: Optional[float] = _f(None, gt=0, le=1)  # LR x gamma at each horizon change
     curriculum: bool = False  # horizon 1 -> train.horizon
     stages: List[StageConfig] = _f(factory=list)  # rnn: the three training stages
+    # the f_r paired with block k (pipeline/models/base.py); None: train.pairing
+    pairing: Optional[str] = _f(None, choices=("paper", "next"))
+    # the regimes whose trials train and validate it; None: both.  The next pairing is
+    # causal only on exploration trials (on tracking trials f_r_{k+1} is feedback of p_{k+1})
+    regimes: Optional[List[str]] = _f(None, choices=("tracking", "exploration"))
 
 
 # --------------------------------------------------------------------------- train
@@ -339,6 +344,13 @@ class Params:
 
 
 # --------------------------------------------------------------------------- loading
+def variant_pairing(p: "Params", name: str) -> str:
+    """The pairing variant ``name`` trains with: its own ``pairing``, else ``train.pairing``;
+    ``lstm_dl``'s residual always the paper's (its law gets the predicted blocks' f_r)."""
+    m = p.models[name]
+    return "paper" if m.arch == "lstm_dl" else (m.pairing or p.train.pairing)
+
+
 def _check_value(path: str, value: Any, meta: dict) -> None:
     if value is None:
         return
@@ -429,6 +441,12 @@ def _check_rules(p: Params) -> None:
             raise ParamsError(f"models.{name}.stages: every stage has 0 epochs; nothing to train")
         if m.gamma is not None and not m.curriculum:
             raise ParamsError(f"models.{name}.gamma: learning-rate decay needs curriculum: true")
+        if m.arch == "lstm_dl" and m.pairing == "next":
+            raise ParamsError(f"models.{name}.pairing: lstm_dl's residual uses the paper pairing "
+                              "(its damping law gets the predicted blocks' f_r itself)")
+        if m.regimes is not None and (not m.regimes or len(set(m.regimes)) != len(m.regimes)):
+            raise ParamsError(f"models.{name}.regimes: a non-empty list of distinct regimes "
+                              f"(tracking, exploration), got {m.regimes}")
     if p.evaluate.max_horizon > p.preprocess.max_horizon:
         raise ParamsError(
             f"evaluate.max_horizon: {p.evaluate.max_horizon} exceeds the blocks kept by "
@@ -506,6 +524,16 @@ def load_params(
     return params_from_layers(layers)
 
 
+def _without_models(layer: Any, names: Sequence[str]) -> Any:
+    """A copy of a config layer without the model variants ``names``."""
+    layer = OmegaConf.create(layer) if isinstance(layer, dict) else layer.copy()
+    models = layer.get("models")
+    for name in names:
+        if models is not None and name in models:
+            del models[name]
+    return layer
+
+
 def params_from_layers(layers: Sequence[Any]) -> Params:
     """Merge config layers (dicts or DictConfigs) onto the schema and validate."""
     schema = OmegaConf.structured(Params)
@@ -514,6 +542,10 @@ def params_from_layers(layers: Sequence[Any]) -> Params:
         for name, c in (raw.get("classes") or {}).items():
             if c is None or "material" not in c:
                 raise ParamsError(f"classes.{name}.material: the class has no material constants")
+        # a layer's `models.<name>: null` removes that variant (e.g. conf/paper.yaml)
+        dropped = [name for name, m in (raw.get("models") or {}).items() if m is None]
+        if dropped:
+            layers = [_without_models(l, dropped) for l in layers]
         merged = OmegaConf.merge(schema, *layers)
         params: Params = OmegaConf.to_object(merged)  # type: ignore[assignment]
     except OmegaConfBaseException as exc:
@@ -548,5 +580,7 @@ def write_profiled_params(root: Path | str, profiles: Sequence[str], dest: Path 
     params = load_params(root, profiles=profiles)
     layers = [OmegaConf.load(root / PARAMS_FILE)] + [OmegaConf.load(f) for f in _profile_files(root, profiles)]
     merged = OmegaConf.merge(*layers)
+    dropped = [name for name, m in (merged.get("models") or {}).items() if m is None]
+    merged = _without_models(merged, dropped)  # what load_params removed (dvc.yaml's foreach reads this file)
     Path(dest).write_text(OmegaConf.to_yaml(merged))
     return params

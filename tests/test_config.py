@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from omegaconf import OmegaConf
 
 from pipeline.config import PROJECT_ROOT, ParamsError, load_params, write_profiled_params
 
@@ -31,6 +32,15 @@ def test_test_profile_is_valid():
     assert params.train.final_epochs == 1
 
 
+def test_a_profile_removes_a_variant_with_null(tmp_path):
+    """conf/paper.yaml: no exploration trials, so no LSTM-next (it learns from them only);
+    the profiled params file (what DVC's foreach reads) has no such variant either."""
+    params = write_profiled_params(PROJECT_ROOT, ["paper"], tmp_path / "params.yaml")
+    assert "lstm_next" not in params.models and "lstm_dl" in params.models
+    assert "lstm_next" not in OmegaConf.load(tmp_path / "params.yaml").models
+    assert "lstm_next" in load_params(PROJECT_ROOT).models
+
+
 # the README ("Params"): an unknown key, a wrong type or an impossible value stops with one
 # message naming the dotted key; each case with its whole message
 @pytest.mark.parametrize(
@@ -47,6 +57,12 @@ def test_test_profile_is_valid():
         ("mpc.horizon=40", "mpc.horizon: 40 exceeds preprocess.max_horizon (15)"),
         ("models.lstm.gamma=0.5", "models.lstm.gamma: learning-rate decay needs curriculum: true"),
         ("mpc.sampling.fz=[5.0,1.0]", "mpc.sampling.fz: min 5.0 must be below max 1.0"),
+        ("models.lstm_next.regimes=[exploration,sawing]",
+         "models.lstm_next.regimes: 'sawing' is not one of tracking, exploration"),
+        ("models.lstm_next.regimes=[]",
+         "models.lstm_next.regimes: a non-empty list of distinct regimes (tracking, exploration), got []"),
+        ("models.lstm_dl.pairing=next", "models.lstm_dl.pairing: lstm_dl's residual uses the paper pairing "
+                                        "(its damping law gets the predicted blocks' f_r itself)"),
     ],
 )
 def test_bad_values_name_the_key(override, message):

@@ -17,11 +17,11 @@ from pipeline.models.rollout import rollout
 M = 4
 
 
-def _members(arch, n, dtype=torch.float64):
+def _members(arch, n, dtype=torch.float64, pairing="paper"):
     out = []
     for seed in range(n):
         torch.manual_seed(seed)
-        m = build_model(arch, M)
+        m = build_model(arch, M, pairing=pairing)
         if arch == "lstm_dl":  # its output layer starts at zero: give the residual a gradient path
             torch.nn.init.normal_(m.output_layer.weight, std=0.3)
         out.append(m.to(dtype))
@@ -34,10 +34,11 @@ def _batch(E, B, L, H, dtype=torch.float64, seed=0):
             torch.randn(E, B, H, M, 9, generator=g, dtype=dtype))
 
 
-@pytest.mark.parametrize("arch", ["lstm", "lstm_dl", "rnn"])
+@pytest.mark.parametrize("arch,pairing", [("lstm", "paper"), ("lstm_dl", "paper"), ("rnn", "paper"),
+                                          ("lstm", "next"), ("rnn", "next")])
 @pytest.mark.parametrize("L,H", [(2, 1), (3, 4)])
-def test_rollout_and_gradients_equal_autograd(arch, L, H):
-    members = _members(arch, 3)
+def test_rollout_and_gradients_equal_autograd(arch, pairing, L, H):
+    members = _members(arch, 3, pairing=pairing)
     history, future = _batch(3, 5, L, H)
     ref_losses = torch.stack([
         ((rollout(m, history[e], future[e, ..., 6:9]) - future[e, ..., :3]) ** 2).mean()
@@ -56,7 +57,10 @@ def test_rollout_and_gradients_equal_autograd(arch, L, H):
 
 
 def test_unfused_models_train_through_autograd():
-    members = [build_model("lstm", M, pairing="next").double() for _ in range(2)]
+    members = [build_model("rnn", M).double() for _ in range(2)]
+    for m in members:  # a recurrence the fused rollout does not compute
+        m.rnn = torch.nn.RNN(m.rnn.input_size, m.rnn.hidden_size, m.rnn.num_layers, nonlinearity="relu",
+                             batch_first=True).double()
     history, future = _batch(2, 5, 3, 2)
     ref = torch.stack([((rollout(m, history[e], future[e, ..., 6:9]) - future[e, ..., :3]) ** 2).mean()
                        for e, m in enumerate(members)])

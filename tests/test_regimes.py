@@ -223,3 +223,20 @@ def test_lstm_dl_starts_as_the_damping_law_with_identified_ka(blocks):
 
 
 FEAT = {"dp": slice(0, 3), "f_s": slice(3, 6), "f_r": slice(6, 9)}
+
+
+def test_a_variant_learns_from_its_regimes_only(blocks, tmp_path):
+    """models.<name>.regimes: lstm_next (the next pairing) trains and validates on the
+    exploration windows only, where the force of the predicted block is exogenous."""
+    from pipeline.models import load_model
+    from pipeline.models.train import train_variant
+
+    params = load_params(PROJECT_ROOT, profiles=["test"])
+    L, H = params.preprocess.history_blocks, params.train.horizon
+    res = train_variant(params, "lstm_next", blocks, tmp_path / "next", seed=0, cache_dir=tmp_path / "cache")
+    expl = {s: len(BlockWindows(blocks / f"{s}.npz", L, H, regimes=["exploration"])) for s in ("train", "val")}
+    both = {s: len(BlockWindows(blocks / f"{s}.npz", L, H)) for s in ("train", "val")}
+    assert (res["train_windows"], res["val_windows"]) == (expl["train"], expl["val"])
+    assert expl["train"] < both["train"] and expl["val"] < both["val"]
+    model, _ = load_model(tmp_path / "next")
+    assert model.pairing == "next"

@@ -35,7 +35,7 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 import numpy as np
 
 from pipeline.atomic import atomic_write_text
-from pipeline.config import Params, ParamsError
+from pipeline.config import Params, ParamsError, variant_pairing
 from pipeline.evaluation import figures
 
 NOT_RUN = "not run"
@@ -167,6 +167,7 @@ class Variant:
     mpc: Optional[dict] = None
     trajectories: Optional[Dict[str, List[str]]] = None
     is_baseline: bool = False
+    pairing: str = "paper"  # the model's f_r pairing (config.variant_pairing)
 
 
 @dataclass
@@ -222,6 +223,8 @@ def load_run(params: Params, root: Path | str) -> RunFiles:
         )
 
     variants = [variant(n, m.label or n) for n, m in params.models.items()]
+    for v in variants:
+        v.pairing = variant_pairing(params, v.name)
     eval_baseline = variant(*EVAL_BASELINE, baseline=True)
     mpc_baseline = variant(*MPC_BASELINE, baseline=True)
     mpc_extra = [variant(n, label, baseline=True) for n, label in MPC_EXTRA]
@@ -359,6 +362,12 @@ def _regime_tables(run: RunFiles, h: int) -> List[str]:
                         cells.append(fmt_mean_std(cell, std))
             rows.append([v.label] + cells)
         lines += [f"{title}:", ""] + table(header, rows) + [""]
+    nexts = [v.label for v in rows_v if v.pairing == "next"]
+    if nexts:  # f_r_{k+1} of a tracking trial is the controller's feedback of p_{k+1}
+        lines += [f"{', '.join(nexts)}: the `next` pairing (the force of the predicted block is an input). "
+                  "On tracking trials that force is the controller's feedback of the positions it predicts, "
+                  "so its tracking columns measure a leak, not the dynamics: judge it on the exploration "
+                  "columns.", ""]
     return lines
 
 

@@ -8,9 +8,10 @@ shuffle of the windows, and has its own loss; only the arithmetic is batched:
   stacked into ``E x ...`` parameters and the multi-step rollout runs for all of them in one
   :class:`~pipeline.models.fused.Rollout` (one ``bmm`` per product, a hand-written
   backward).  Adam is elementwise, so one optimizer over the stacked parameters updates each
-  member as its own optimizer would.
-- other models (e.g. the ``next`` pairing): the members are kept as they are and rolled out
-  one after the other, through autograd.
+  member as its own optimizer would.  A ``next``-pairing model's inputs are re-paired into
+  the paper layout first (:func:`~pipeline.models.rollout.as_paper_pairing`).
+- other models: the members are kept as they are and rolled out one after the other,
+  through autograd.
 
 No arithmetic mixes the members, so a member's result is the same in any ensemble, of any
 size (``tests/test_ensemble.py``): how the seeds are grouped into processes does not change
@@ -28,7 +29,7 @@ from torch import nn
 from pipeline.data.blocks import FEATURES
 from pipeline.models.base import BlockDynamics
 from pipeline.models.fused import Rollout, layout_of, model_weights
-from pipeline.models.rollout import rollout
+from pipeline.models.rollout import as_paper_pairing, rollout
 
 
 class SeedEnsemble(nn.Module):
@@ -89,6 +90,8 @@ class SeedEnsemble(nn.Module):
         E, B, _, M, _ = history.shape
         H = future_f_r.shape[2]
         future_f_r = future_f_r.to(history.dtype)
+        if self._templates[0].pairing == "next":  # the same inputs, in the paper pairing's layout
+            history, future_f_r = as_paper_pairing(history, future_f_r)
         prior = None
         if hasattr(self._templates[0], "prior"):
             # the prior has no parameters and the members share its buffers (the training

@@ -304,10 +304,11 @@ def _activations_ok(seq: nn.Sequential, tanh_after_last: bool) -> bool:
 
 def layout_of(model: nn.Module) -> Optional[Layout]:
     """The :class:`Layout` of a model the fused rollout computes, or None (then the ensemble
-    uses autograd through :func:`~pipeline.models.rollout.rollout`): the ``paper`` pairing
-    and either the LSTM layout (``input_layer``, ``lstm``, ``output_layer``) or the RNN's
-    (``encoder``, ``rnn`` with tanh, ``decoder``)."""
-    if getattr(model, "pairing", None) != "paper":
+    uses autograd through :func:`~pipeline.models.rollout.rollout`): the LSTM layout
+    (``input_layer``, ``lstm``, ``output_layer``) or the RNN's (``encoder``, ``rnn`` with tanh,
+    ``decoder``).  :class:`Rollout` computes the ``paper`` pairing; a ``next`` model's
+    inputs are re-paired first (:func:`~pipeline.models.rollout.as_paper_pairing`)."""
+    if getattr(model, "pairing", None) not in ("paper", "next"):
         return None
     lstm, rnn = getattr(model, "lstm", None), getattr(model, "rnn", None)
     rec = lstm if isinstance(lstm, nn.LSTM) else rnn if isinstance(rnn, nn.RNN) else None

@@ -134,6 +134,18 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
     return torch.cat(preds, dim=1).reshape(K, H, M, 3)
 
 
+def as_paper_pairing(history: torch.Tensor, future_f_r: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The ``next`` pairing's inputs laid out for the ``paper`` pairing's rollout, which then
+    feeds the model exactly the ``next`` sequence (history block ``i`` with block ``i+1``'s
+    f_r, the last one with ``future_f_r[..., 0]``, predicted block ``h`` with
+    ``future_f_r[..., h]``).  ``history: ... x L x M x 9``, ``future_f_r: ... x H x M x 3``
+    with the same leading dims (``B == K``); the last block of the returned forces is a
+    placeholder (the paper pairing does not use ``future_f_r[..., H-1]``)."""
+    f_r = torch.cat([history[..., 1:, :, _FR], future_f_r[..., :1, :, :].to(history.dtype)], dim=-3)
+    shifted = torch.cat([future_f_r[..., 1:, :, :], future_f_r[..., -1:, :, :]], dim=-3)
+    return torch.cat([history[..., :6], f_r], dim=-1), shifted
+
+
 @dataclass
 class _FastWeights:
     """The rollout's regrouped weights (feature-major; ``D`` the first layer's width, ``E``

@@ -47,7 +47,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from tqdm import tqdm
 
 from pipeline.atomic import atomic_write_text
-from pipeline.config import Params, to_dict
+from pipeline.config import Params, to_dict, variant_pairing
 from pipeline.data.datasets import BlockWindows, window_loader
 from pipeline.data.normalize import Normalizer
 from pipeline.models.early_stopping import early_stopping_callbacks
@@ -282,8 +282,9 @@ def train_group(
     cfg, tc = params.models[name], params.train
     L, H = params.preprocess.history_blocks, tc.horizon
     curriculum = Curriculum(phases_for(cfg, tc))
-    train_set = BlockWindows(blocks_dir / "train.npz", L, H, max_samples=tc.max_train_samples)
-    val_set = BlockWindows(blocks_dir / "val.npz", L, H)
+    # a variant may learn from some regimes only (models.<name>.regimes: the next pairing on exploration)
+    train_set = BlockWindows(blocks_dir / "train.npz", L, H, max_samples=tc.max_train_samples, regimes=cfg.regimes)
+    val_set = BlockWindows(blocks_dir / "val.npz", L, H, regimes=cfg.regimes)
     for split, ds in (("train", train_set), ("val", val_set)):
         if len(ds) == 0:
             raise ValueError(f"{ds.path}: no window of L+H = {L}+{H} blocks inside one trial ({split} split)")
@@ -306,7 +307,7 @@ def train_group(
         members = []
         for seed in seeds:  # each member initialized exactly as a single-seed run of its seed
             pl.seed_everything(seed, workers=True, verbose=False)
-            model = build_model(cfg.arch, train_set.block_size, pairing="paper" if cfg.arch == "lstm_dl" else tc.pairing)
+            model = build_model(cfg.arch, train_set.block_size, pairing=variant_pairing(params, name))
             if hasattr(model, "set_normalizer"):  # structured variants compute their prior in physical units
                 model.set_normalizer(Normalizer.load(blocks_dir / "stats.json"), 1.0 / params.sim.control_hz)
             members.append(model)
