@@ -447,6 +447,11 @@ def _check_rules(p: Params) -> None:
         if m.regimes is not None and (not m.regimes or len(set(m.regimes)) != len(m.regimes)):
             raise ParamsError(f"models.{name}.regimes: a non-empty list of distinct regimes "
                               f"(tracking, exploration), got {m.regimes}")
+        if m.regimes is not None and "tracking" not in m.regimes and p.preprocess.source == "recordings":
+            # the importer's trials are the recorded (tracking) controller's: nothing to learn from
+            raise ParamsError(f"models.{name}.regimes: {m.regimes}, but the recordings (preprocess.source: "
+                              f"recordings) are tracking trials; leave the variant out of this run: "
+                              f"dvc exp run -S preprocess.source=recordings -S '~models.{name}'")
     if p.evaluate.max_horizon > p.preprocess.max_horizon:
         raise ParamsError(
             f"evaluate.max_horizon: {p.evaluate.max_horizon} exceeds the blocks kept by "
@@ -494,8 +499,10 @@ def _profile_files(root: Path, profiles: Sequence[str]) -> List[Path]:
 
 
 def _parse_override(item: str) -> DictConfig:
+    if item.startswith("~"):  # Hydra's (and dvc exp run -S's) delete: ~models.lstm_next removes the variant
+        return OmegaConf.from_dotlist([f"{item[1:].split('=', 1)[0]}=null"])
     if "=" not in item:
-        raise ParamsError(f"override '{item}': expected dotted.key=value")
+        raise ParamsError(f"override '{item}': expected dotted.key=value or ~dotted.key")
     return OmegaConf.from_dotlist([item])
 
 

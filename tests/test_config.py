@@ -61,6 +61,10 @@ def test_a_profile_removes_a_variant_with_null(tmp_path):
          "models.lstm_next.regimes: 'sawing' is not one of tracking, exploration"),
         ("models.lstm_next.regimes=[]",
          "models.lstm_next.regimes: a non-empty list of distinct regimes (tracking, exploration), got []"),
+        ("preprocess.source=recordings",
+         "models.lstm_next.regimes: ['exploration'], but the recordings (preprocess.source: recordings) are "
+         "tracking trials; leave the variant out of this run: "
+         "dvc exp run -S preprocess.source=recordings -S '~models.lstm_next'"),
         ("models.lstm_dl.pairing=next", "models.lstm_dl.pairing: lstm_dl's residual uses the paper pairing "
                                         "(its damping law gets the predicted blocks' f_r itself)"),
     ],

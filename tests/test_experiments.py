@@ -59,6 +59,8 @@ def test_preprocess_depends_on_the_source_of_params(tmp_path, monkeypatch, sourc
     write_profiled_params(PROJECT_ROOT, ["test"], tmp_path / "params.yaml")
     params = yaml.safe_load((tmp_path / "params.yaml").read_text())
     params["preprocess"]["source"] = source
+    if source == "recordings":  # no exploration trials: the variant that learns from them only is left out
+        del params["models"]["lstm_next"]
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     monkeypatch.chdir(tmp_path)  # DVC resolves stage names from the working directory
     repo = Repo.init(tmp_path, no_scm=True)

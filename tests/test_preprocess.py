@@ -175,7 +175,7 @@ def test_wrong_sampling_period_is_an_error(params, tmp_path):
 
 def test_recordings_source_assigns_roles_and_splits_from_params(tmp_path, caplog):
     p = load_params(PROJECT_ROOT, profiles=["test"], overrides=[
-        "preprocess.source=recordings",
+        "preprocess.source=recordings", "models.lstm_next=null",  # recordings have no exploration trials
         "preprocess.recordings.val_fraction=0.3", "preprocess.recordings.roles={carrot: seen, potato: unseen}"])
     trials = [synthetic_trial(f"06_05_{k:02d}", "carrot", 300, k) for k in range(10)]
     trials += [synthetic_trial(f"12_05_{k:02d}", "potato", 300, 20 + k) for k in range(3)]

@@ -194,7 +194,7 @@ def test_cli_prints_a_summary_and_fails_cleanly(src, tmp_path, capsys):
 def test_imported_recordings_preprocess_with_roles_from_params(src, tmp_path):
     import_recordings(src, tmp_path / "data" / "recordings")
     p = load_params(PROJECT_ROOT, profiles=["test"], overrides=[
-        "preprocess.source=recordings",
+        "preprocess.source=recordings", "models.lstm_next=null",  # recordings have no exploration trials
         "preprocess.recordings.roles={carrot: seen, potato: unseen}", "preprocess.recordings.val_fraction=0.0"])
     res = preprocess(p, trials_dir_for(p, tmp_path), tmp_path / "blocks")
     assert res.splits["train"].trial_id.tolist() == ["06_05_06"]
