@@ -316,3 +316,37 @@ def test_paper_claims_are_computed_from_the_files(tmp_path, params):
     md = rp.write_report(params, tmp_path, "reports").read_text()
     assert "## The paper's claims in this run" in md and "**does not reproduce**" in md
     assert "better in 8 of 32" in md  # LSTM's 8 cells only
+
+
+def test_prediction_targets_are_computed_from_the_files(tmp_path, params):
+    """Issue #12's targets follow the numbers; a next-pairing variant is judged on the
+    exploration cells only (its tracking cells measure the tracking controller's feedback)."""
+    make_run(tmp_path, np.random.default_rng(4), skip_eval=())
+    hk = f"h{params.evaluate.test_horizon}"
+
+    def set_eval(name, tracking, exploration, curve=(0.1, 0.2, 0.3), ranking=(0.9, 0.7)):
+        src = tmp_path / "metrics" / "evaluate" / "lstm.json"
+        m = json.loads(src.read_text())
+        m["test_mse_mm2"] = {r: {ro: {"h1": v, hk: 2 * v} for ro in ("seen", "unseen", "total")}
+                             for r, v in (("tracking", tracking), ("exploration", exploration))}
+        m["val_mse_by_horizon_mm2"] = list(curve)
+        m["ranking_spearman"] = {"seen": ranking[0], "unseen": ranking[1], "total": 0.8, "skipped": 0}
+        _write(tmp_path / "metrics" / "evaluate" / f"{name}.json", json.dumps(m))
+
+    set_eval("const_velocity", 0.9, 0.9)
+    set_eval("damping_law", 0.3, 0.3)
+    set_eval("lstm", 0.2, 0.2)
+    set_eval("lstm_next", 5.0, 0.25, ranking=(0.85, 0.65))
+
+    def verdicts(name):
+        label = params.models[name].label
+        return [c["met"] for c in rp.prediction_target_checks(rp.load_run(params, tmp_path)) if c["model"] == label]
+
+    assert verdicts("lstm") == [True, True, True]
+    assert verdicts("lstm_next") == [True, True, True]  # its 5.0 tracking cells are not counted
+    set_eval("lstm", 0.2, 0.35, curve=(0.2, 0.1, 0.3), ranking=(0.9, 0.5))  # loses on exploration, dips, ranks badly
+    assert verdicts("lstm") == [False, False, False]
+    set_eval("lstm_next", 0.1, 0.31)  # now worse than the damping law where it is judged
+    assert verdicts("lstm_next")[0] is False
+    md = rp.write_report(params, tmp_path, "reports").read_text()
+    assert "### Targets (issue #12)" in md and "exploration/seen/h1 vs Damping law" in md

@@ -337,6 +337,7 @@ def _prediction_section(run: RunFiles) -> List[str]:
     lines += ["", MSE_DEFINITION, ""]
     lines += _regime_tables(run, h)
     lines += _ranking_table(run)
+    lines += _prediction_targets_section(run)
     return lines
 
 
@@ -715,6 +716,55 @@ def _sawing_section(params: Params, run: RunFiles, out_dir: Path) -> List[str]:
 def _mse(v: Variant, regime: str, role: str, h: str) -> Optional[float]:
     cell = ((v.evaluate or {}).get("test_mse_mm2", {}).get(regime, {}).get(role, {}) or {}).get(h)
     return None if cell is None else float(cell)
+
+
+def prediction_target_checks(run: RunFiles) -> List[Dict[str, Any]]:
+    """Issue #12's prediction targets for every learned variant, from the evaluate files:
+    better than constant velocity and the damping law at h1 and hH on seen and unseen classes
+    (in both regimes; a ``next``-pairing variant in the exploration regime only, where its
+    force input is not feedback), the validation MSE growing with the horizon, and the ranking
+    Spearman >= 0.8 seen / 0.6 unseen (asked of the best variant and LSTM-lr-c).  Each check:
+    ``{"model", "target", "measured", "met"}``, ``met`` None when an input did not run."""
+    hk = f"h{run.test_horizon}"
+    bases = [b for b in (run.eval_baseline, run.damping_baseline) if b is not None and b.evaluate is not None]
+    checks: List[Dict[str, Any]] = []
+    for v in run.variants:
+        add = lambda target, measured, met: checks.append(  # noqa: E731
+            {"model": v.label, "target": target, "measured": measured, "met": met})
+        if v.evaluate is None:
+            add("all targets", NOT_RUN, None)
+            continue
+        regimes = ("exploration",) if v.pairing == "next" else REGIMES
+        cells = [(r, ro, h) for r in regimes for ro in ("seen", "unseen") for h in ("h1", hk)
+                 if _mse(v, r, ro, h) is not None and all(_mse(b, r, ro, h) is not None for b in bases)]
+        lost = [f"{'/'.join(c)} vs {b.label.replace(' (baseline)', '')}" for c in cells for b in bases
+                if not _mse(v, *c) < _mse(b, *c)]
+        add(f"better than {' and '.join(b.label.replace(' (baseline)', '') for b in bases)} at h1 and {hk}, "
+            f"seen and unseen, {'/'.join(regimes)}",
+            f"{len(cells) * len(bases) - len(lost)} of {len(cells) * len(bases)}" + (f"; short: {'; '.join(lost)}"
+                                                                                  if lost else ""),
+            (not lost) if cells and bases else None)
+        curve = v.evaluate.get("val_mse_by_horizon_mm2")
+        dips = [f"h{i + 1} {fmt(curve[i])} > h{i + 2} {fmt(curve[i + 1])}"
+                for i in range(len(curve or []) - 1) if curve[i + 1] < curve[i]]
+        add("validation MSE grows with the horizon", "; ".join(dips) or "monotone", None if not curve else not dips)
+        r = v.evaluate.get("ranking_spearman") or {}
+        seen, unseen = r.get("seen"), r.get("unseen")
+        add("ranking Spearman >= 0.8 seen, >= 0.6 unseen (best variant, LSTM-lr-c)",
+            f"seen {fmt(seen)}, unseen {fmt(unseen)}",
+            None if seen is None or unseen is None else bool(seen >= 0.8 and unseen >= 0.6))
+    return checks
+
+
+def _prediction_targets_section(run: RunFiles) -> List[str]:
+    checks = prediction_target_checks(run)
+    if not checks or run.test_horizon is None:
+        return []
+    verdict = {True: "met", False: "**short**", None: NOT_RUN}
+    return ["### Targets (issue #12)", "",
+            "Computed from the metrics above; *short* = the run falls short of the target.", "",
+            *table(["Model", "target", "measured", "verdict"],
+                   [(c["model"], c["target"], c["measured"], verdict[c["met"]]) for c in checks]), ""]
 
 
 def claim_checks(run: RunFiles) -> List[Tuple[str, Optional[bool], str]]:
