@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Dict, List, Sequence
 
 from pipeline.bench.repro import copy_project
-from pipeline.config import PROJECT_ROOT
 
 OUTPUTS = ("data", "models", "metrics", "plots", "reports")
 # every module of the package, imported the way any CLI call or test run imports it

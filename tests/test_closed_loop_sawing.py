@@ -1,7 +1,6 @@
 """The closed loop end to end on the real simulator: data from the test profile's trials, a
 trained LSTM-lr-c, and the MPC cutting a stiff object by sawing (slow: 0.5-3 min, by load)."""
 
-import dataclasses
 
 import numpy as np
 import pytest

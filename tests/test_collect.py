@@ -2,7 +2,6 @@
 
 import dataclasses
 
-import numpy as np
 import pytest
 
 from pipeline.config import PROJECT_ROOT, load_params

@@ -20,7 +20,6 @@ import runpy
 import shlex
 import sys
 import tomllib
-from pathlib import Path
 from typing import List
 
 import pytest

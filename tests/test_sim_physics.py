@@ -70,7 +70,7 @@ def test_a_failure_is_an_outcome(params, env):
     trial = run_tracking_trial(params, "cake", cls.gains.cls, _mid_size(cls), seed=0, timeout_s=0.5, env=env)
     assert trial.meta["outcome"] == "timeout" and trial.meta["time_to_board_s"] is None
     assert len(trial) == 101 and trial.t[-1] == pytest.approx(0.5)
-    obs = env.reset("cake", cls, _mid_size(cls), seed=0)
+    env.reset("cake", cls, _mid_size(cls), seed=0)
     assert env.step(np.array([np.nan, 0.0, 0.0])).outcome == "non_finite"
 
 
