@@ -138,3 +138,35 @@ def test_seed_logger_keeps_its_own_and_shared_metrics(tmp_path):
         assert names == ["epoch.tsv", "lr.tsv", "val/loss.tsv"], names
         value = (tmp_path / f"s{seed}" / "plots" / "metrics" / "val" / "loss.tsv").read_text().splitlines()[1]
         assert value.split("\t")[-1] == ("1.0" if seed == 3 else "2.0")
+
+
+def test_window_prior_equals_the_prior_of_any_batch(blocks_dir):
+    """lstm_dl's prior computed once per window is, bit for bit, the prior of every batch and
+    of every shorter horizon, so training with it gives the same losses as computing it."""
+    from pipeline.data.datasets import AnnotatedWindows, BlockWindows, window_loader
+    from pipeline.data.normalize import Normalizer
+
+    windows = BlockWindows(blocks_dir / "train.npz", 3, 4)
+    members = []
+    for seed in range(2):
+        torch.manual_seed(seed)
+        m = build_model("lstm_dl", windows.block_size)
+        torch.nn.init.normal_(m.output_layer.weight, std=0.3)
+        m.set_normalizer(Normalizer.load(blocks_dir / "stats.json"), 0.005)
+        members.append(m)
+    ens = SeedEnsemble(members)
+    prior = ens.window_prior(windows, chunk=7)  # chunks unlike the batches
+    assert prior.shape == (len(windows), 4, windows.block_size, 3)
+    assert SeedEnsemble(_members("lstm", 2)).window_prior(windows) is None
+    loader = window_loader(AnnotatedWindows(windows, prior), 5, ensemble_seeds=[0, 1])
+    loader.batch_sampler.set_epoch(1)
+    for history, future, _, rows in loader:
+        E, B = history.shape[:2]
+        for h in (4, 2):
+            f_r = future[:, :, :h, :, 6:9]
+            direct = members[0].prior(history.reshape(E * B, *history.shape[2:]), f_r.reshape(E * B, *f_r.shape[2:]))
+            assert torch.equal(direct.reshape(E, B, h, -1, 3), rows[:, :, :h])
+            assert torch.equal(member_losses(ens, history, future[:, :, :h], rows),
+                               member_losses(ens, history, future[:, :, :h]))
+    with pytest.raises(ValueError, match="rows for"):
+        AnnotatedWindows(windows, prior[1:])

@@ -194,7 +194,11 @@ class BlockWindows(Dataset):
         self.regime = data.trial_regime[trial]  # (NW,) str
         self.role = None if data.trial_role is None else data.trial_role[trial]  # (NW,) str, None if the file has no roles
         self.ka = torch.from_numpy(data.trial_ka[trial].reshape(len(trial), 3))  # NW x 3 float64
-        self._offsets = torch.arange(history + horizon)
+        # every window as a row of one overlapping view (NB - L - H + 1) x (L+H) x M x 9: a
+        # batch is one index_select of whole windows
+        n_win, M = max(len(blocks) - history - horizon + 1, 0), self.block_size
+        self._windows = self.blocks.as_strided((n_win, history + horizon, M, N_FEATURES),
+                                               (M * N_FEATURES, M * N_FEATURES, N_FEATURES, 1))
 
     def __len__(self) -> int:
         return len(self.starts)
@@ -202,7 +206,8 @@ class BlockWindows(Dataset):
     def batch(self, idx: torch.Tensor) -> Window:
         """Windows ``idx (B,)`` -> ``(B x L x M x 9, B x H x M x 9, B)``; an ``E x B`` index
         (one batch per ensemble member) gives ``E x B x ...``."""
-        w = self.blocks[self.starts[idx].unsqueeze(-1) + self._offsets]  # ... x (L+H) x M x 9
+        w = self._windows.index_select(0, self.starts[idx].reshape(-1))
+        w = w.view(*idx.shape, *w.shape[1:])  # ... x (L+H) x M x 9
         return w[..., : self.history, :, :], w[..., self.history :, :, :], self.class_index[idx]
 
     def __getitems__(self, indices: Sequence[int]) -> Window:
@@ -215,6 +220,28 @@ class BlockWindows(Dataset):
             raise IndexError(f"window {i} out of range ({len(self)} windows)")
         h, f, c = self.batch(torch.tensor([i]))
         return h[0], f[0], c[0]
+
+
+class AnnotatedWindows(Dataset):
+    """:class:`BlockWindows` with one more tensor per window, gathered with each batch:
+    ``extra NW x ...`` (e.g. a prediction prior that depends only on the window, computed once
+    instead of every epoch).  ``dataset[idx]`` -> ``(history, future, class index, extra[idx])``."""
+
+    def __init__(self, windows: BlockWindows, extra: torch.Tensor) -> None:
+        if extra.shape[0] != len(windows):
+            raise ValueError(f"AnnotatedWindows: {extra.shape[0]} rows for {len(windows)} windows of {windows.path}")
+        self.windows, self.extra = windows, extra
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def batch(self, idx: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`BlockWindows.batch` and the extra rows of ``idx`` (``B`` or ``E x B``)."""
+        rows = self.extra.index_select(0, idx.reshape(-1))
+        return (*self.windows.batch(idx), rows.view(*idx.shape, *rows.shape[1:]))
+
+    def __getitems__(self, indices: Sequence[int]) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.batch(torch.as_tensor(indices, dtype=torch.int64))
 
 
 def identity_collate(batch: Window) -> Window:
@@ -266,7 +293,7 @@ class EnsembleBatches(Sampler[torch.Tensor]):
         return iter(orders.split(self.batch_size, dim=1))
 
 
-def window_loader(dataset: BlockWindows, batch_size: int, shuffle_seed: Optional[int] = None,
+def window_loader(dataset: BlockWindows | AnnotatedWindows, batch_size: int, shuffle_seed: Optional[int] = None,
                   ensemble_seeds: Optional[Sequence[int]] = None) -> DataLoader:
     """Batches of windows, gathered in one index per batch (no per-sample collation).
 

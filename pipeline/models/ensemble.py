@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from pipeline.data.blocks import FEATURES
+from pipeline.data.datasets import BlockWindows
 from pipeline.models.base import BlockDynamics
 from pipeline.models.fused import Rollout, layout_of, model_weights
 from pipeline.models.rollout import rollout
@@ -69,28 +70,50 @@ class SeedEnsemble(nn.Module):
         preds = self._fused(history, future_f_r, None)  # E x H x 3M x B
         return preds.permute(0, 3, 1, 2).reshape(E, B, -1, M, 3)
 
-    def losses(self, history: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+    def losses(self, history: torch.Tensor, future: torch.Tensor, prior: Optional[torch.Tensor] = None) -> torch.Tensor:
         """Each member's multi-step MSE on its own batch: ``history E x B x L x M x 9``,
         ``future E x B x H x M x 9`` (its ``f_r`` drives the rollout, its ``Δp`` is the target)
-        -> ``E``."""
+        -> ``E``.  ``prior``: the members' :meth:`window_prior` rows of the batch
+        (``E x B x H' x M x 3``, ``H' >= H``; its first ``H`` blocks are used), else computed."""
         f_r, dp = future[..., FEATURES["f_r"]], future[..., FEATURES["dp"]]
         if not self.fused:
             return ((self.rollout(history, f_r) - dp) ** 2).mean(dim=(1, 2, 3, 4))
         E, B, H, M, _ = future.shape
-        return self._fused(history, f_r, dp.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1))
+        return self._fused(history, f_r, dp.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1), prior)
+
+    def window_prior(self, windows: BlockWindows, chunk: int = 4096) -> Optional[torch.Tensor]:
+        """The prior of every window (``NW x H x M x 3``, the windows' full horizon), or None
+        for a model without a prior (or one the fused rollout does not cover).
+
+        The prior (``lstm_dl``'s damping law) has no parameters and depends only on the
+        window: computed once here instead of every step.  It is computed window by window
+        (no arithmetic mixes windows), so its rows equal those computed on any batch, and its
+        first ``h`` blocks those computed at a shorter horizon ``h``
+        (``tests/test_ensemble.py``)."""
+        if not self.fused or not hasattr(self._templates[0], "prior"):
+            return None
+        f_r = FEATURES["f_r"]
+        parts = []
+        with torch.no_grad():
+            for start in range(0, len(windows), chunk):
+                history, future, _ = windows.batch(torch.arange(start, min(start + chunk, len(windows))))
+                parts.append(self._templates[0].prior(history, future[..., f_r].to(history.dtype)))
+        return torch.cat(parts) if parts else None
 
     def _check(self, history: torch.Tensor, future_f_r: torch.Tensor) -> None:
         if history.shape[0] != self.size or future_f_r.shape[0] != self.size:
             raise ValueError(f"SeedEnsemble: {self.size} members, history {tuple(history.shape)}, "
                              f"future {tuple(future_f_r.shape)}")
 
-    def _fused(self, history: torch.Tensor, future_f_r: torch.Tensor, target: Optional[torch.Tensor]) -> torch.Tensor:
+    def _fused(self, history: torch.Tensor, future_f_r: torch.Tensor, target: Optional[torch.Tensor],
+               prior: Optional[torch.Tensor] = None) -> torch.Tensor:
         self._check(history, future_f_r)
         E, B, _, M, _ = history.shape
         H = future_f_r.shape[2]
         future_f_r = future_f_r.to(history.dtype)
-        prior = None
-        if hasattr(self._templates[0], "prior"):
+        if prior is not None:  # E x B x H' x M x 3 precomputed rows
+            prior = prior[:, :, :H].reshape(E, B, H, 3 * M).permute(0, 2, 3, 1).contiguous()  # E x H x 3M x B
+        elif hasattr(self._templates[0], "prior"):
             # the prior has no parameters and the members share its buffers (the training
             # statistics): one call for all members' batches
             prior = self._templates[0].prior(history.reshape(E * B, *history.shape[2:]),

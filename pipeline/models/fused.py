@@ -33,6 +33,7 @@ The values and gradients equal autograd's through :func:`rollout` to float round
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import List, Optional, Tuple
 
@@ -55,11 +56,13 @@ class Layout:
     decoder: int
 
 
+@functools.lru_cache(maxsize=None)
 def _gate_order(n: int) -> torch.Tensor:
     """Rows of ``nn.LSTM``'s (i, f, g, o) gates reordered to (i, f, o, g)."""
     return torch.cat([torch.arange(0, 2 * n), torch.arange(3 * n, 4 * n), torch.arange(2 * n, 3 * n)])
 
 
+@functools.lru_cache(maxsize=None)
 def _dp_cols(M: int) -> torch.Tensor:
     """Columns of a flattened ``M x 9`` block input that hold the displacements."""
     return torch.arange(9 * M).view(M, 9)[:, FEATURES["dp"]].reshape(-1)

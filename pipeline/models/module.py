@@ -26,7 +26,7 @@ from pipeline.models.base import BlockDynamics
 from pipeline.models.ensemble import SeedEnsemble
 from pipeline.models.rollout import rollout
 
-Batch = Tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+Batch = Tuple[torch.Tensor, ...]  # (history, future, class index[, prior])
 
 
 def multistep_loss(model: BlockDynamics, history: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
@@ -35,10 +35,12 @@ def multistep_loss(model: BlockDynamics, history: torch.Tensor, future: torch.Te
     return torch.mean((pred - future[..., FEATURES["dp"]]) ** 2)
 
 
-def member_losses(ensemble: SeedEnsemble, history: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+def member_losses(ensemble: SeedEnsemble, history: torch.Tensor, future: torch.Tensor,
+                  prior: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Each member's :func:`multistep_loss` on its own batch: ``E x B x L x M x 9`` history,
-    ``E x B x H x M x 9`` future -> ``E`` (:meth:`SeedEnsemble.losses`)."""
-    return ensemble.losses(history, future)
+    ``E x B x H x M x 9`` future (``prior``: precomputed ``E x B x H' x M x 3``) -> ``E``
+    (:meth:`SeedEnsemble.losses`)."""
+    return ensemble.losses(history, future, prior)
 
 
 class DynamicsModule(pl.LightningModule):
@@ -70,14 +72,16 @@ class DynamicsModule(pl.LightningModule):
         return torch.optim.Adam(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay, foreach=True)
 
     def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
-        history, future, _ = batch
+        history, future = batch[0], batch[1]
+        prior = batch[3] if len(batch) > 3 else None  # AnnotatedWindows: the window_prior rows
         if history.dim() == 4:  # a single member's B x ... batch
             history, future = history.unsqueeze(0), future.unsqueeze(0)
+            prior = prior.unsqueeze(0) if prior is not None else None
         # manual optimization: the same zero_grad / backward / step as Lightning's automatic
         # loop, without its closure and hook machinery (a third of a step at these sizes)
         opt = self.optimizers()
         opt.zero_grad()
-        losses = member_losses(self.model, history, future[:, :, : self.horizon])
+        losses = member_losses(self.model, history, future[:, :, : self.horizon], prior)
         loss = losses.sum()
         self.manual_backward(loss)
         opt.step()

@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from pipeline.atomic import atomic_write_text
 from pipeline.config import Params, to_dict
-from pipeline.data.datasets import BlockWindows, window_loader
+from pipeline.data.datasets import AnnotatedWindows, BlockWindows, window_loader
 from pipeline.data.normalize import Normalizer
 from pipeline.models.early_stopping import early_stopping_callbacks
 from pipeline.models.curriculum import Curriculum, phases_for
@@ -317,9 +317,11 @@ def train_group(
         bar = [EpochBar(label, position)] if progress else []
         trainer = make_trainer(curriculum, [*bar, *callbacks, *early_stopping_callbacks(params, curriculum)], ckpt_dir,
                                live_loggers(run_lives, seeds, resumed))
+        prior = ensemble.window_prior(train_set)  # lstm_dl's damping law: once per window, not per step
+        train_data = train_set if prior is None else AnnotatedWindows(train_set, prior)
         trainer.fit(
             module,
-            train_dataloaders=window_loader(train_set, tc.batch_size, ensemble_seeds=seeds),
+            train_dataloaders=window_loader(train_data, tc.batch_size, ensemble_seeds=seeds),
             val_dataloaders=window_loader(val_set, VAL_BATCH),
             ckpt_path=str(last) if resumed else None,
         )
