@@ -170,3 +170,22 @@ def test_window_prior_equals_the_prior_of_any_batch(blocks_dir):
                                member_losses(ens, history, future[:, :, :h]))
     with pytest.raises(ValueError, match="rows for"):
         AnnotatedWindows(windows, prior[1:])
+
+
+@pytest.mark.parametrize("arch", ["lstm", "lstm_dl", "rnn"])
+def test_backward_losses_equal_autograd_bit_for_bit(arch):
+    """Training's direct call of the fused backward gives autograd's losses and gradients
+    exactly, and no gradient to a frozen parameter group (the RNN's stages)."""
+    members = _members(arch, 2, torch.float32)
+    history, future = _batch(2, 7, 3, 4, torch.float32)
+    ref, direct = SeedEnsemble(copy.deepcopy(members)), SeedEnsemble(copy.deepcopy(members))
+    for ens in (ref, direct):
+        for p in ens.param_groups()["encoder"]:
+            p.requires_grad_(False)
+    losses = member_losses(ref, history, future)
+    losses.sum().backward()
+    got = direct.backward_losses(history, future)
+    assert torch.equal(got, losses.detach()) and not got.requires_grad
+    for a, b in zip(ref.weights, direct.weights):
+        assert (a.grad is None) == (b.grad is None) == (not a.requires_grad)
+        assert a.grad is None or torch.equal(a.grad, b.grad)

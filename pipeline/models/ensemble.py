@@ -32,6 +32,14 @@ from pipeline.models.fused import Rollout, layout_of, model_weights
 from pipeline.models.rollout import rollout
 
 
+class _DirectContext:
+    """What :class:`Rollout`'s forward and backward use of autograd's context, for calling
+    them directly."""
+
+    def save_for_backward(self, *tensors: torch.Tensor) -> None:
+        self.saved_tensors = tensors
+
+
 class SeedEnsemble(nn.Module):
     """``E`` models (one per seed) of one arch and sizes; :meth:`rollout` is batched over them."""
 
@@ -81,6 +89,27 @@ class SeedEnsemble(nn.Module):
         E, B, H, M, _ = future.shape
         return self._fused(history, f_r, dp.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1), prior)
 
+    def backward_losses(self, history: torch.Tensor, future: torch.Tensor,
+                        prior: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """:meth:`losses` (detached) with the gradient of their sum added to the ``.grad`` of
+        every trainable parameter: ``loss.sum().backward()`` without autograd's graph and
+        engine for the fused rollout (its forward and hand-written backward called directly:
+        the same numbers, bit for bit, ``tests/test_ensemble.py``); through autograd otherwise."""
+        if not self.fused:
+            losses = self.losses(history, future, prior)
+            losses.sum().backward()
+            return losses.detach()
+        f_r, dp = future[..., FEATURES["f_r"]], future[..., FEATURES["dp"]]
+        E, B, H, M, _ = future.shape
+        ctx = _DirectContext()
+        with torch.no_grad():
+            losses = self._fused(history, f_r, dp.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1), prior, ctx)
+            grads = Rollout.backward(ctx, torch.ones_like(losses))[5:]
+            for w, g in zip(self.weights, grads):
+                if w.requires_grad:  # a frozen group (the RNN's stages) gets none, as with autograd
+                    w.grad = g if w.grad is None else w.grad.add_(g)
+        return losses
+
     def window_prior(self, windows: BlockWindows, chunk: int = 4096) -> Optional[torch.Tensor]:
         """The prior of every window (``NW x H x M x 3``, the windows' full horizon), or None
         for a model without a prior (or one the fused rollout does not cover).
@@ -106,7 +135,9 @@ class SeedEnsemble(nn.Module):
                              f"future {tuple(future_f_r.shape)}")
 
     def _fused(self, history: torch.Tensor, future_f_r: torch.Tensor, target: Optional[torch.Tensor],
-               prior: Optional[torch.Tensor] = None) -> torch.Tensor:
+               prior: Optional[torch.Tensor] = None, ctx: Optional["_DirectContext"] = None) -> torch.Tensor:
+        """The fused rollout (:class:`Rollout`); with ``ctx`` its forward is called directly
+        (no autograd node: :meth:`backward_losses` calls its backward)."""
         self._check(history, future_f_r)
         E, B, _, M, _ = history.shape
         H = future_f_r.shape[2]
@@ -119,6 +150,8 @@ class SeedEnsemble(nn.Module):
             prior = self._templates[0].prior(history.reshape(E * B, *history.shape[2:]),
                                              future_f_r.reshape(E * B, *future_f_r.shape[2:]))
             prior = prior.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1)  # E x H x 3M x B
+        if ctx is not None:
+            return Rollout.forward(ctx, self.layout, history, future_f_r, prior, target, *self.weights)
         return Rollout.apply(self.layout, history, future_f_r, prior, target, *self.weights)
 
     def members(self) -> List[BlockDynamics]:

@@ -81,14 +81,14 @@ class DynamicsModule(pl.LightningModule):
         # loop, without its closure and hook machinery (a third of a step at these sizes)
         opt = self.optimizers()
         opt.zero_grad()
-        losses = member_losses(self.model, history, future[:, :, : self.horizon], prior)
-        loss = losses.sum()
-        self.manual_backward(loss)
+        # the gradients of the members' summed loss without autograd's engine (the fused
+        # rollout's backward called directly; the same numbers)
+        losses = self.model.backward_losses(history, future[:, :, : self.horizon], prior)
         opt.step()
         # accumulated by hand: a per-step self.log costs ~1.7 ms, a third of a step
-        self._train_sum += losses.detach() * history.shape[1]
+        self._train_sum += losses * history.shape[1]
         self._train_n += history.shape[1]
-        return loss.detach()
+        return losses.sum()
 
     def on_train_epoch_start(self) -> None:
         self._train_sum, self._train_n = torch.zeros(self.model.size), 0
