@@ -241,6 +241,8 @@ mpc:
     strokes: 0               # of the K candidates, this many are sawing strokes (f_y reverses once)
   push:                      # the constant-push baseline (stage mpc_push): f_r = (X stiffness, 0, F), Ka = mpc.ka
     forces: [4.0, 8.0, 12.0, 16.0, 20.0]   # N; the top of sampling.fz is added
+    stall_s: 10.0            # s: a knife descending less than stall_mm in this long has stalled: the trial ends ("stalled", a failure; 0 = run to mpc.timeout_s)
+    stall_mm: 0.1            # mm (docs/mpc.md "The constant push")
 
 report:
   sawing_classes: [cake, eggplant]   # Fig. 4: a soft and a stiff class

@@ -300,6 +300,10 @@ class PushConfig:
     """The constant-push baseline (stage ``mpc_push``): f_r = (X stiffness, 0, F) for each F."""
 
     forces: List[float] = _f(factory=lambda: [4.0, 8.0, 12.0, 16.0, 20.0], gt=0)  # N; + the top of sampling.fz
+    # a trial whose knife edge descends less than stall_mm in stall_s has stalled: it ends
+    # there (outcome "stalled") instead of at mpc.timeout_s; stall_s = 0 runs every trial to the timeout
+    stall_s: float = _f(10.0, ge=0)
+    stall_mm: float = _f(0.1, ge=0)
 
 
 @dataclass

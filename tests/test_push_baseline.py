@@ -61,3 +61,28 @@ def test_report_push_table():
     rows = [line for line in text.splitlines() if line.startswith("| 4 N") or line.startswith("| 20 N")]
     assert len(rows) == 2 and rows[0].startswith("| 4 N") and rows[1].startswith("| 20 N")  # numeric order
     assert "0.2 (30" in rows[1] and "20 N: 1" in text
+
+
+def test_a_stalled_push_ends_early_with_the_same_trajectory():
+    """A pepper under a 4 N push stops descending at the skin: with the stall rule the trial
+    ends there as ``stalled`` (the last ``stall_s`` descended less than ``stall_mm``); without
+    it the same trial runs on to the timeout along the same trajectory."""
+    from pipeline.evaluation.closed_loop import TrialRunner
+
+    def run(stall_s):
+        params = load_params(PROJECT_ROOT, profiles=["test"], overrides=[
+            "mpc.timeout_s=4.0", f"mpc.push.stall_s={stall_s}", "mpc.push.stall_mm=0.1"])
+        spec = next(s for s in plan_trials(params) if s.class_name == "pepper")
+        runner = TrialRunner(params, "push", None, push_force=4.0)
+        try:
+            return runner.run(spec)
+        finally:
+            runner.close()
+
+    stalled, full = run(1.0), run(0.0)
+    assert stalled.outcome == "stalled" and full.outcome == "timeout" and full.time_s == pytest.approx(4.0)
+    assert 1.0 < stalled.time_s < 4.0 and stalled.time_to_cut_s is None
+    n, window = len(stalled.p_z), 200  # 1 s at 200 Hz
+    assert stalled.p_z[n - 1 - window] - stalled.p_z[-1] < 1e-4 <= (stalled.p_z[:n - 1 - window]
+                                                                  - stalled.p_z[window:n - 1]).min()
+    assert (stalled.p_z == full.p_z[:n]).all() and (stalled.f_r_z == full.f_r_z[:n]).all()

@@ -6,7 +6,9 @@ trial's object size and seeds come from ``mpc.seed``, the class name and the tri
 only (:func:`pipeline.seeding.stable_seed`), so every controller meets the same
 objects and a trial's result does not depend on which worker ran it.  The knife starts
 ``sim.start_clearance`` above the object; the env reports success (board reached), the
-torque limit and non-finite states; ``mpc.timeout_s`` of simulated time is a timeout.
+torque limit and non-finite states; ``mpc.timeout_s`` of simulated time is a timeout.  The
+constant push (``push``) also ends when it has stalled (``stalled``, a failure): its knife
+edge descended less than ``mpc.push.stall_mm`` over the last ``mpc.push.stall_s``.
 
 Metrics per trial (:class:`TrialResult`):
 
@@ -336,10 +338,18 @@ class TrialRunner:
         obs = env.reset(spec.class_name, params.classes[spec.class_name], spec.size, spec.seed,
                         start_clearance=params.sim.start_clearance, timeout_s=params.mpc.timeout_s)
         ctrl = PushController(params.mpc.ka, params.mpc.kp_x, float(self.push_force), obs.p, n_max + 1)
+        # stalled: the edge descended less than stall_mm over the last stall_s (window steps)
+        window = int(round(params.mpc.push.stall_s * params.sim.control_hz))
+        stall_m = params.mpc.push.stall_mm * 1e-3
+        stalled = False
         while not obs.done and ctrl.n < n_max:
             obs = env.step(ctrl.command(obs))
+            # ctrl.p[n - window] is the edge window steps before obs (recorded: steps 0..n-1)
+            if window and ctrl.n >= window and not obs.done and ctrl.p[ctrl.n - window, 2] - obs.p[2] < stall_m:
+                stalled = True
+                break
         ctrl.record(obs)  # the final observation
-        outcome = str(obs.outcome) if obs.done else "timeout"
+        outcome = str(obs.outcome) if obs.done else "stalled" if stalled else "timeout"
         n = ctrl.n
         return self._result(spec, ctrl.t[:n], ctrl.p[:n], ctrl.f_r[:n], outcome,
                             float(obs.t) if outcome == "success" else None, [])
