@@ -32,7 +32,7 @@ from pipeline.config import PROJECT_ROOT, load_params
 from pipeline.data.datasets import BlockWindows, window_loader
 from pipeline.models.curriculum import Curriculum, Phase
 from pipeline.models.ensemble import SeedEnsemble
-from pipeline.models.module import DynamicsModule, member_losses, multistep_loss
+from pipeline.models.module import DynamicsModule, multistep_loss
 from pipeline.models.registry import build_model
 from pipeline.models.train import VAL_BATCH, make_trainer, quiet_lightning, train_seeds
 
@@ -81,8 +81,7 @@ def _plain_loop(model, opt, train_loader, val_loader) -> Callable[[int], float]:
         model.train()
         for history, future, _ in train_loader:
             opt.zero_grad(set_to_none=True)
-            loss = member_losses(model, history.unsqueeze(0), future.unsqueeze(0)).sum()
-            loss.backward()
+            model.backward_losses(history.unsqueeze(0), future.unsqueeze(0))  # the module's loss and gradients
             opt.step()
         model.eval()
         with torch.no_grad():
