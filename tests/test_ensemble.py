@@ -189,3 +189,21 @@ def test_backward_losses_equal_autograd_bit_for_bit(arch):
     for a, b in zip(ref.weights, direct.weights):
         assert (a.grad is None) == (b.grad is None) == (not a.requires_grad)
         assert a.grad is None or torch.equal(a.grad, b.grad)
+
+
+def test_rollout_with_a_precomputed_prior_is_the_same(blocks_dir):
+    """Validation passes the window_prior rows to rollout: the same predictions, bit for bit."""
+    from pipeline.data.datasets import BlockWindows
+    from pipeline.data.normalize import Normalizer
+
+    windows = BlockWindows(blocks_dir / "val.npz", 3, 4)
+    m = build_model("lstm_dl", windows.block_size)
+    torch.nn.init.normal_(m.output_layer.weight, std=0.3)
+    m.set_normalizer(Normalizer.load(blocks_dir / "stats.json"), 0.005)
+    prior = SeedEnsemble([m]).window_prior(windows)
+    idx = torch.arange(3, len(windows), 2)
+    history, future, _ = windows.batch(idx)
+    with torch.no_grad():
+        for h in (4, 2):
+            f_r = future[:, :h, :, 6:9]
+            assert torch.equal(rollout(m, history, f_r, prior[idx]), rollout(m, history, f_r))

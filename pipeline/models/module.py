@@ -105,11 +105,12 @@ class DynamicsModule(pl.LightningModule):
         self._val_members = self.model.members()
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
-        history, future, _ = batch
+        history, future = batch[0], batch[1]
+        prior = batch[3] if len(batch) > 3 else None  # AnnotatedWindows: the window_prior rows
         s = self._val_sums
         s["n"] += len(history)
         for e, member in enumerate(self._val_members):
-            pred = rollout(member, history, future[..., FEATURES["f_r"]])
+            pred = rollout(member, history, future[..., FEATURES["f_r"]], prior)
             # per-window mean over its M x 3 entries of each block: B x H
             err = ((pred - future[..., FEATURES["dp"]]) ** 2).mean(dim=(-1, -2))
             s["cur"][e] += err[:, : self.horizon].mean(dim=1).sum()

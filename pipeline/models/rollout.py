@@ -54,7 +54,8 @@ from pipeline.models.base import BlockDynamics, FastState
 _DP, _FS, _FR = FEATURES["dp"], FEATURES["f_s"], FEATURES["f_r"]
 
 
-def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
+def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tensor,
+            prior: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Predict ``H`` blocks of normalized displacements recursively.
 
     Args:
@@ -66,6 +67,10 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
         future_f_r: ``K x H x M x 3`` normalized reference forces of the predicted blocks
             (``K == B`` or ``B == 1``); when it is a ``K x H x 1 x 3`` tensor expanded
             over M (stride 0, a force held over each block) the fast path uses that.
+
+        prior: a structured model's ``model.prior(history, future_f_r)`` when the caller
+            has it already (``K x H' x M x 3``, ``H' >= H``, e.g. computed once per window);
+            None computes it.
 
     Returns:
         ``K x H x M x 3`` normalized predicted displacements ``Δp̂`` of the H blocks.
@@ -89,7 +94,8 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
     if not torch.is_grad_enabled() and model.fast_layers() is not None and not hasattr(model, "prior"):
         return _rollout_fast(model, history, future_f_r)
 
-    prior = model.prior(history, future_f_r).reshape(K, H, 1, 3 * M) if hasattr(model, "prior") else None
+    if hasattr(model, "prior"):
+        prior = (model.prior(history, future_f_r) if prior is None else prior[:, :H]).reshape(K, H, 1, 3 * M)
     last = history[:, -1]  # B x M x 9
     dp, f_s = last[..., _DP], last[..., _FS]  # B x M x 3 each: the held f_s
     f_s_k = f_s.expand(K, M, 3)

@@ -317,12 +317,14 @@ def train_group(
         bar = [EpochBar(label, position)] if progress else []
         trainer = make_trainer(curriculum, [*bar, *callbacks, *early_stopping_callbacks(params, curriculum)], ckpt_dir,
                                live_loggers(run_lives, seeds, resumed))
-        prior = ensemble.window_prior(train_set)  # lstm_dl's damping law: once per window, not per step
-        train_data = train_set if prior is None else AnnotatedWindows(train_set, prior)
+        # lstm_dl's damping law: once per window, not at every step and every validation
+        train_prior, val_prior = ensemble.window_prior(train_set), ensemble.window_prior(val_set)
+        train_data = train_set if train_prior is None else AnnotatedWindows(train_set, train_prior)
+        val_data = val_set if val_prior is None else AnnotatedWindows(val_set, val_prior)
         trainer.fit(
             module,
             train_dataloaders=window_loader(train_data, tc.batch_size, ensemble_seeds=seeds),
-            val_dataloaders=window_loader(val_set, VAL_BATCH),
+            val_dataloaders=window_loader(val_data, VAL_BATCH),
             ckpt_path=str(last) if resumed else None,
         )
     if trainer.current_epoch < curriculum.total_epochs:
