@@ -142,3 +142,72 @@ def test_seed_logger_keeps_its_own_and_shared_metrics(tmp_path):
         assert names == ["epoch.tsv", "lr.tsv", "val/loss.tsv"], names
         value = (tmp_path / f"s{seed}" / "plots" / "metrics" / "val" / "loss.tsv").read_text().splitlines()[1]
         assert value.split("\t")[-1] == ("1.0" if seed == 3 else "2.0")
+
+
+def test_window_prior_equals_the_prior_of_any_batch(blocks_dir):
+    """lstm_dl's prior computed once per window is, bit for bit, the prior of every batch and
+    of every shorter horizon, so training with it gives the same losses as computing it."""
+    from pipeline.data.datasets import AnnotatedWindows, BlockWindows, window_loader
+    from pipeline.data.normalize import Normalizer
+
+    windows = BlockWindows(blocks_dir / "train.npz", 3, 4)
+    members = []
+    for seed in range(2):
+        torch.manual_seed(seed)
+        m = build_model("lstm_dl", windows.block_size)
+        torch.nn.init.normal_(m.output_layer.weight, std=0.3)
+        m.set_normalizer(Normalizer.load(blocks_dir / "stats.json"), 0.005)
+        members.append(m)
+    ens = SeedEnsemble(members)
+    prior = ens.window_prior(windows, chunk=7)  # chunks unlike the batches
+    assert prior.shape == (len(windows), 4, windows.block_size, 3)
+    assert SeedEnsemble(_members("lstm", 2)).window_prior(windows) is None
+    loader = window_loader(AnnotatedWindows(windows, prior), 5, ensemble_seeds=[0, 1])
+    loader.batch_sampler.set_epoch(1)
+    for history, future, _, rows in loader:
+        E, B = history.shape[:2]
+        for h in (4, 2):
+            f_r = future[:, :, :h, :, 6:9]
+            direct = members[0].prior(history.reshape(E * B, *history.shape[2:]), f_r.reshape(E * B, *f_r.shape[2:]))
+            assert torch.equal(direct.reshape(E, B, h, -1, 3), rows[:, :, :h])
+            assert torch.equal(member_losses(ens, history, future[:, :, :h], rows),
+                               member_losses(ens, history, future[:, :, :h]))
+    with pytest.raises(ValueError, match="rows for"):
+        AnnotatedWindows(windows, prior[1:])
+
+
+@pytest.mark.parametrize("arch", ["lstm", "lstm_dl", "rnn"])
+def test_backward_losses_equal_autograd_bit_for_bit(arch):
+    """Training's direct call of the fused backward gives autograd's losses and gradients
+    exactly, and no gradient to a frozen parameter group (the RNN's stages)."""
+    members = _members(arch, 2, torch.float32)
+    history, future = _batch(2, 7, 3, 4, torch.float32)
+    ref, direct = SeedEnsemble(copy.deepcopy(members)), SeedEnsemble(copy.deepcopy(members))
+    for ens in (ref, direct):
+        for p in ens.param_groups()["encoder"]:
+            p.requires_grad_(False)
+    losses = member_losses(ref, history, future)
+    losses.sum().backward()
+    got = direct.backward_losses(history, future)
+    assert torch.equal(got, losses.detach()) and not got.requires_grad
+    for a, b in zip(ref.weights, direct.weights):
+        assert (a.grad is None) == (b.grad is None) == (not a.requires_grad)
+        assert a.grad is None or torch.equal(a.grad, b.grad)
+
+
+def test_rollout_with_a_precomputed_prior_is_the_same(blocks_dir):
+    """Validation passes the window_prior rows to rollout: the same predictions, bit for bit."""
+    from pipeline.data.datasets import BlockWindows
+    from pipeline.data.normalize import Normalizer
+
+    windows = BlockWindows(blocks_dir / "val.npz", 3, 4)
+    m = build_model("lstm_dl", windows.block_size)
+    torch.nn.init.normal_(m.output_layer.weight, std=0.3)
+    m.set_normalizer(Normalizer.load(blocks_dir / "stats.json"), 0.005)
+    prior = SeedEnsemble([m]).window_prior(windows)
+    idx = torch.arange(3, len(windows), 2)
+    history, future, _ = windows.batch(idx)
+    with torch.no_grad():
+        for h in (4, 2):
+            f_r = future[:, :h, :, 6:9]
+            assert torch.equal(rollout(m, history, f_r, prior[idx]), rollout(m, history, f_r))

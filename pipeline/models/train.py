@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from pipeline.atomic import atomic_write_text
 from pipeline.config import Params, to_dict, variant_pairing
-from pipeline.data.datasets import BlockWindows, window_loader
+from pipeline.data.datasets import AnnotatedWindows, BlockWindows, window_loader
 from pipeline.data.normalize import Normalizer
 from pipeline.models.early_stopping import early_stopping_callbacks
 from pipeline.models.curriculum import Curriculum, phases_for
@@ -318,10 +318,14 @@ def train_group(
         bar = [EpochBar(label, position)] if progress else []
         trainer = make_trainer(curriculum, [*bar, *callbacks, *early_stopping_callbacks(params, curriculum)], ckpt_dir,
                                live_loggers(run_lives, seeds, resumed))
+        # lstm_dl's damping law: once per window, not at every step and every validation
+        train_prior, val_prior = ensemble.window_prior(train_set), ensemble.window_prior(val_set)
+        train_data = train_set if train_prior is None else AnnotatedWindows(train_set, train_prior)
+        val_data = val_set if val_prior is None else AnnotatedWindows(val_set, val_prior)
         trainer.fit(
             module,
-            train_dataloaders=window_loader(train_set, tc.batch_size, ensemble_seeds=seeds),
-            val_dataloaders=window_loader(val_set, VAL_BATCH),
+            train_dataloaders=window_loader(train_data, tc.batch_size, ensemble_seeds=seeds),
+            val_dataloaders=window_loader(val_data, VAL_BATCH),
             ckpt_path=str(last) if resumed else None,
         )
     if trainer.current_epoch < curriculum.total_epochs:
