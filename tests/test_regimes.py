@@ -105,6 +105,19 @@ def test_evaluation_catches_a_leak(blocks):
             assert leak["exploration"][role][h] > cv["exploration"][role][h]
 
 
+def _hand_integrated(f_s: np.ndarray, f_r: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The damping law step by step: ``f_s`` (M x 3) held, ``f_r`` (H x M x 3) per predicted
+    block, ``u`` the command of the step before; returns the H x M x 3 relative displacements."""
+    expect = np.zeros((len(f_r), M, 3))
+    for h in range(len(f_r)):
+        acc = u.copy()
+        for m in range(M):
+            expect[h, m] = acc * DT
+            acc = acc + KA * (f_s[m] - f_r[h, m])
+        u = KA * (f_s[-1] - f_r[h, -1])
+    return expect
+
+
 def test_damping_law_baseline_on_exact_damping_data(blocks):
     """Free-space exploration blocks follow the law exactly; in contact f_s is held, so the
     error grows with the horizon -- checked against the hand-written step loop."""
@@ -117,13 +130,7 @@ def test_damping_law_baseline_on_exact_damping_data(blocks):
     f_r_prev = norm.denormalize(hist[i, -1, -1, 6:9].double().numpy(), "f_r")
     f_r = norm.denormalize(fut[i, :, :, 6:9].double().numpy(), "f_r")
     u = KA * (f_s[-1] - f_r_prev)
-    expect = np.zeros((3, M, 3))
-    for h in range(3):
-        acc = u.copy()
-        for m in range(M):
-            expect[h, m] = acc * DT
-            acc = acc + KA * (f_s[m] - f_r[h, m])
-        u = KA * (f_s[-1] - f_r[h, -1])
+    expect = _hand_integrated(f_s, f_r, u)
     np.testing.assert_allclose(norm.denormalize(pred[i].double().numpy(), "dp"), expect, rtol=1e-4, atol=1e-9)
     # the trial's Ka is required
     with pytest.raises(ev.EvaluationError, match="Ka"):
@@ -144,13 +151,7 @@ def test_lagged_damping_law_integrates_the_previous_blocks_force(blocks):
     f_r_last = norm.denormalize(hist[i, -1, :, 6:9].double().numpy(), "f_r")
     f_r = np.concatenate([f_r_last[None], norm.denormalize(fut[i, :2, :, 6:9].double().numpy(), "f_r")])
     u = KA * (f_s[-1] - f_r_last[-1])
-    expect = np.zeros((3, M, 3))
-    for h in range(3):
-        acc = u.copy()
-        for m in range(M):
-            expect[h, m] = acc * DT
-            acc = acc + KA * (f_s[m] - f_r[h, m])
-        u = KA * (f_s[-1] - f_r[h, -1])
+    expect = _hand_integrated(f_s, f_r, u)
     np.testing.assert_allclose(norm.denormalize(pred[i].double().numpy(), "dp"), expect, rtol=1e-4, atol=1e-9)
     other = fut[..., 6:9].clone()
     other[:, 0] += 1.0  # another force over the first predicted block

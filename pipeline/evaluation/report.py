@@ -30,7 +30,7 @@ import shutil
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -541,6 +541,13 @@ def _class_value(v: Variant, c: str, key: str) -> Optional[float]:
     return None if value is None else float(value)
 
 
+def _check_adder(checks: List[Dict[str, Any]], v: Variant) -> Callable[[str, str, Optional[bool]], None]:
+    """``add(target, measured, met)`` appending one of ``v``'s target checks to ``checks``."""
+    def add(target: str, measured: str, met: Optional[bool]) -> None:
+        checks.append({"model": v.label, "target": target, "measured": measured, "met": met})
+    return add
+
+
 def target_checks(params: Params, run: RunFiles) -> List[Dict[str, Any]]:
     """Issue #13's targets for every learned variant, computed from the metrics files.
 
@@ -551,8 +558,7 @@ def target_checks(params: Params, run: RunFiles) -> List[Dict[str, Any]]:
     damping = next((v for v in run.mpc_extra or [] if v.name == MPC_EXTRA[0][0]), None)
     checks: List[Dict[str, Any]] = []
     for v in run.variants:
-        add = lambda target, measured, met: checks.append(  # noqa: E731
-            {"model": v.label, "target": target, "measured": measured, "met": met})
+        add = _check_adder(checks, v)
         if v.mpc is None:
             add("all targets", NOT_RUN, None)
             continue
@@ -614,10 +620,14 @@ def _targets_section(params: Params, run: RunFiles) -> List[str]:
              f"Stiff classes: {', '.join(params.report.stiff_classes)}; soft classes: "
              f"{', '.join(params.report.soft_classes)} (`report.stiff_classes` / `report.soft_classes`). "
              "Computed from the metrics above; *short* = the run falls short of the target.", ""]
+    return lines + _checks_table(checks) + [""]
+
+
+def _checks_table(checks: List[Dict[str, Any]]) -> List[str]:
+    """A targets table: one row per ``{"model", "target", "measured", "met"}`` check."""
     verdict = {True: "met", False: "**short**", None: NOT_RUN}
-    lines += table(["Model", "target", "measured", "verdict"],
-                   [(c["model"], c["target"], c["measured"], verdict[c["met"]]) for c in checks])
-    return lines + [""]
+    return table(["Model", "target", "measured", "verdict"],
+                 [(c["model"], c["target"], c["measured"], verdict[c["met"]]) for c in checks])
 
 
 def _push_section(params: Params, push: Optional[dict]) -> List[str]:
@@ -729,8 +739,7 @@ def prediction_target_checks(run: RunFiles) -> List[Dict[str, Any]]:
     bases = [b for b in (run.eval_baseline, run.damping_baseline) if b is not None and b.evaluate is not None]
     checks: List[Dict[str, Any]] = []
     for v in run.variants:
-        add = lambda target, measured, met: checks.append(  # noqa: E731
-            {"model": v.label, "target": target, "measured": measured, "met": met})
+        add = _check_adder(checks, v)
         if v.evaluate is None:
             add("all targets", NOT_RUN, None)
             continue
@@ -760,11 +769,9 @@ def _prediction_targets_section(run: RunFiles) -> List[str]:
     checks = prediction_target_checks(run)
     if not checks or run.test_horizon is None:
         return []
-    verdict = {True: "met", False: "**short**", None: NOT_RUN}
     return ["### Targets (issue #12)", "",
             "Computed from the metrics above; *short* = the run falls short of the target.", "",
-            *table(["Model", "target", "measured", "verdict"],
-                   [(c["model"], c["target"], c["measured"], verdict[c["met"]]) for c in checks]), ""]
+            *_checks_table(checks), ""]
 
 
 def claim_checks(run: RunFiles) -> List[Tuple[str, Optional[bool], str]]:
