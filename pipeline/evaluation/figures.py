@@ -65,7 +65,7 @@ _save = save_png
 def mse_vs_horizon(curves: Sequence[Curve], path: Path | str, unit: str = "mm$^2$") -> None:
     """The paper's Fig. 3: per-block MSE of the relative displacements against the horizon,
     one line per model (band: ± std over seeds), baselines dashed."""
-    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    fig, ax = plt.subplots(figsize=(8.5, 4.0))
     for c in curves:
         style = "--" if c.dashed else "-"
         (line,) = ax.plot(c.horizon_s, c.mse, style, marker="o", markersize=3, label=c.label)
@@ -78,7 +78,7 @@ def mse_vs_horizon(curves: Sequence[Curve], path: Path | str, unit: str = "mm$^2
     if all(np.all(np.asarray(c.mse) > 0) for c in curves):
         ax.set_yscale("log")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the axes: the curves stay visible
     fig.tight_layout()
     _save(fig, Path(path))
 
