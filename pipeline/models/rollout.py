@@ -96,10 +96,13 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
 
     if hasattr(model, "prior"):
         prior = (model.prior(history, future_f_r) if prior is None else prior[:, :H]).reshape(K, H, 1, 3 * M)
+    paper = getattr(model, "pairing", "paper") == "paper"
+    if not paper and B == K:  # the same sequence, in the paper pairing's layout (one code path)
+        history, future_f_r = as_paper_pairing(history, future_f_r)
+        paper = True
     last = history[:, -1]  # B x M x 9
     dp, f_s = last[..., _DP], last[..., _FS]  # B x M x 3 each: the held f_s
     f_s_k = f_s.expand(K, M, 3)
-    paper = getattr(model, "pairing", "paper") == "paper"
     if paper:
         # v_k = f_r_k: the whole history, including the first prediction, is candidate-free
         y, state = model(history.reshape(B, L, 9 * M), None)
@@ -110,19 +113,14 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
         f_r_of = lambda h: future_f_r[:, h - 1]  # noqa: E731  predicted block h's v
     else:
         first = torch.cat([dp.expand(K, M, 3), f_s_k, future_f_r[:, 0]], dim=-1)  # K x M x 9
-        # History inputs: block i's [Δp, f_s] with block i+1's f_r, i = 0..L-2.
+        # B == 1 (B == K was re-paired above): the candidate-free history inputs, block i's
+        # [Δp, f_s] with block i+1's f_r (i = 0..L-2), run once and broadcast
         state = None
         if L > 1:
             past = torch.cat([history[:, :-1, :, :6], history[:, 1:, :, _FR]], dim=-1)  # B x (L-1) x M x 9
-            if B == K:
-                # Same batch: run the history and the first prediction in one call.
-                x = torch.cat([past, first.unsqueeze(1)], dim=1).reshape(K, L, 9 * M)
-                y, state = model(x, None)
-                y = y[:, -1:]
-            else:
-                _, state = model(past.reshape(B, L - 1, 9 * M), None)
-                state = model.expand_state(state, K)
-                y, state = model(first.reshape(K, 1, 9 * M), state)
+            _, state = model(past.reshape(B, L - 1, 9 * M), None)
+            state = model.expand_state(state, K)
+            y, state = model(first.reshape(K, 1, 9 * M), state)
         else:
             y, state = model(first.reshape(K, 1, 9 * M), None)
         f_r_of = lambda h: future_f_r[:, h]  # noqa: E731
