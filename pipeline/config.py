@@ -535,6 +535,11 @@ def load_params(
     return params_from_layers(layers)
 
 
+def _dropped_models(cfg: Any) -> List[str]:
+    """The variants a merged config sets to ``null`` (removed, e.g. by conf/paper.yaml)."""
+    return [name for name, m in (cfg.get("models") or {}).items() if m is None]
+
+
 def _without_models(layer: Any, names: Sequence[str]) -> Any:
     """A copy of a config layer without the model variants ``names``."""
     layer = OmegaConf.create(layer) if isinstance(layer, dict) else layer.copy()
@@ -554,7 +559,7 @@ def params_from_layers(layers: Sequence[Any]) -> Params:
             if c is None or "material" not in c:
                 raise ParamsError(f"classes.{name}.material: the class has no material constants")
         # a layer's `models.<name>: null` removes that variant (e.g. conf/paper.yaml)
-        dropped = [name for name, m in (raw.get("models") or {}).items() if m is None]
+        dropped = _dropped_models(raw)
         if dropped:
             layers = [_without_models(l, dropped) for l in layers]
         merged = OmegaConf.merge(schema, *layers)
@@ -591,7 +596,6 @@ def write_profiled_params(root: Path | str, profiles: Sequence[str], dest: Path 
     params = load_params(root, profiles=profiles)
     layers = [OmegaConf.load(root / PARAMS_FILE)] + [OmegaConf.load(f) for f in _profile_files(root, profiles)]
     merged = OmegaConf.merge(*layers)
-    dropped = [name for name, m in (merged.get("models") or {}).items() if m is None]
-    merged = _without_models(merged, dropped)  # what load_params removed (dvc.yaml's foreach reads this file)
+    merged = _without_models(merged, _dropped_models(merged))  # what load_params removed (dvc.yaml's foreach reads this file)
     Path(dest).write_text(OmegaConf.to_yaml(merged))
     return params
