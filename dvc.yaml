@@ -36,6 +36,7 @@ plots:
         plots/evaluate/const_velocity.csv: mse_mm2
         plots/evaluate/damping_law.csv: mse_mm2
         plots/evaluate/damping_law_lagged.csv: mse_mm2
+        plots/evaluate/damping_law_identified.csv: mse_mm2
       title: Validation MSE of the relative displacements vs horizon (per block)
       x_label: horizon (blocks of 50 ms)
       y_label: MSE (mm^2)
@@ -170,6 +171,7 @@ stages:
       - pipeline/control/damping.py
       - pipeline/data/__init__.py
       - pipeline/data/blocks.py
+      - pipeline/data/datasets.py
       - pipeline/data/normalize.py
       - pipeline/data/trial.py
       - pipeline/errors.py
@@ -418,6 +420,59 @@ stages:
           x: horizon
           y: mse_mm2
 
+  evaluate_damping_law_identified:  # Ka identified per window, the arm's velocity lag fitted on train: LSTM-DL's prior
+    cmd: python stages/evaluate.py --baseline damping_law_identified
+    deps:
+      - stages/evaluate.py
+      - pipeline/__init__.py
+      - pipeline/atomic.py
+      - pipeline/config.py
+      - pipeline/control/__init__.py
+      - pipeline/control/damping.py
+      - pipeline/data/__init__.py
+      - pipeline/data/blocks.py
+      - pipeline/data/datasets.py
+      - pipeline/data/normalize.py
+      - pipeline/data/trial.py
+      - pipeline/errors.py
+      - pipeline/evaluation/__init__.py
+      - pipeline/evaluation/horizon.py
+      - pipeline/evaluation/ranking.py
+      - pipeline/models/__init__.py
+      - pipeline/models/base.py
+      - pipeline/models/damping_law.py
+      - pipeline/models/io.py
+      - pipeline/models/lstm.py
+      - pipeline/models/lstm_dl.py
+      - pipeline/models/registry.py
+      - pipeline/models/rnn.py
+      - pipeline/models/rollout.py
+      - pipeline/mpc
+      - pipeline/seeding.py
+      - pipeline/sim/__init__.py
+      - pipeline/sim/env.py
+      - pipeline/sim/force_law.py
+      - pipeline/sim/knife.py
+      - pipeline/sim/objects.py
+      - pipeline/sim/robot.py
+      - pipeline/sim/sensor.py
+      - pipeline/sim/world.py
+      - data/blocks
+      - data/ranking
+    params:
+      - evaluate
+      - mpc.cost
+      - preprocess.history_blocks
+      - preprocess.block_size
+      - sim.control_hz
+      - train.horizon
+    metrics:
+      - metrics/evaluate/damping_law_identified.json
+    plots:
+      - plots/evaluate/damping_law_identified.csv:
+          x: horizon
+          y: mse_mm2
+
   mpc:
     foreach: ${models}
     do:
@@ -430,6 +485,7 @@ stages:
         - pipeline/control
         - pipeline/data/__init__.py
         - pipeline/data/blocks.py
+        - pipeline/data/datasets.py
         - pipeline/data/normalize.py
         - pipeline/data/tracking.py
         - pipeline/data/trial.py
@@ -483,6 +539,7 @@ stages:
       - pipeline/control
       - pipeline/data/__init__.py
       - pipeline/data/blocks.py
+      - pipeline/data/datasets.py
       - pipeline/data/normalize.py
       - pipeline/data/tracking.py
       - pipeline/data/trial.py
@@ -532,6 +589,7 @@ stages:
       - pipeline/control
       - pipeline/data/__init__.py
       - pipeline/data/blocks.py
+      - pipeline/data/datasets.py
       - pipeline/data/normalize.py
       - pipeline/data/tracking.py
       - pipeline/data/trial.py
@@ -587,6 +645,7 @@ stages:
       - pipeline/control
       - pipeline/data/__init__.py
       - pipeline/data/blocks.py
+      - pipeline/data/datasets.py
       - pipeline/data/normalize.py
       - pipeline/data/tracking.py
       - pipeline/data/trial.py

@@ -187,6 +187,7 @@ models:                      # one train/evaluate/mpc stage per variant; the pap
     arch: lstm_dl
     lr: 2.0e-4               # LSTM's row of the paper's table (same schedule: H = 5 throughout)
     weight_decay: 3.0e-4
+    velocity_lag: true       # the law lags the command through the arm's velocity loop, c fitted on the train split
   lstm_next:                 # beyond the paper: the paper's LSTM given the force of the predicted block (the MPC's
     label: LSTM-next         # candidate), learnt where that force is exogenous: the exploration trials only
     arch: lstm

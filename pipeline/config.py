@@ -221,6 +221,9 @@ class ModelConfig:
     # the regimes whose trials train and validate it; None: both.  The next pairing is
     # causal only on exploration trials (on tracking trials f_r_{k+1} is feedback of p_{k+1})
     regimes: Optional[List[str]] = _f(None, choices=("tracking", "exploration"))
+    # lstm_dl: its damping law lags the command through the arm's velocity loop, with the lag
+    # fitted on the training windows (pipeline/models/lstm_dl.py); false: no lag
+    velocity_lag: bool = False
 
 
 # --------------------------------------------------------------------------- train
@@ -448,6 +451,9 @@ def _check_rules(p: Params) -> None:
         if m.arch == "lstm_dl" and m.pairing == "next":
             raise ParamsError(f"models.{name}.pairing: lstm_dl's residual uses the paper pairing "
                               "(its damping law gets the predicted blocks' f_r itself)")
+        if m.velocity_lag and m.arch != "lstm_dl":
+            raise ParamsError(f"models.{name}.velocity_lag: only lstm_dl has a damping-law prior to lag "
+                              f"(arch is {m.arch})")
         if m.regimes is not None and (not m.regimes or len(set(m.regimes)) != len(m.regimes)):
             raise ParamsError(f"models.{name}.regimes: a non-empty list of distinct regimes "
                               f"(tracking, exploration), got {m.regimes}")

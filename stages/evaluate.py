@@ -3,6 +3,8 @@
     python stages/evaluate.py NAME                      # every seed of models/NAME
     python stages/evaluate.py --baseline const_velocity
     python stages/evaluate.py --baseline damping_law    # u = Ka (f_s - f_r), the trial's Ka
+    python stages/evaluate.py --baseline damping_law_lagged      # block h gets block h-1's f_r
+    python stages/evaluate.py --baseline damping_law_identified  # Ka per window, lag fitted on train
 
 Writes metrics/evaluate/<name>.json and plots/evaluate/<name>.csv; the ranking Spearman
 uses data/ranking/states.npz (the ranking stage) when it exists.

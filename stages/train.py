@@ -26,7 +26,8 @@ def main() -> None:
     results = train_seeds(params, name, "data/blocks", f"models/{name}", f"plots/train/{name}")
     for seed, r in results.items():
         print(f"{name} seed {seed}: val_loss (H={params.train.horizon}) {r['val_loss']:.4f} "
-              f"after {r['epochs']} epochs in {r['seconds']:.1f} s")
+              f"after {r['epochs']} epochs in {r['seconds']:.1f} s"
+              + (f"; prior's velocity lag c = {r['velocity_lag']}" if "velocity_lag" in r else ""))
 
 
 if __name__ == "__main__":

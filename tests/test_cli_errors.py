@@ -61,7 +61,7 @@ def _cases(good: Path, bad: Path) -> Dict[str, Tuple[List[str], Path, str]]:
         "arg-collect": (_stage("collect", "durian"), good, f"error: classes.durian: no such class (known: {classes})"),
         "arg-train": (_stage("train", "gru"), good, f"error: models.gru: no such model variant (have {models})"),
         "arg-evaluate": (_stage("evaluate", "--baseline", "oracle"), good,
-                         "error: evaluate.py: argument --baseline: invalid choice: 'oracle' (choose from 'const_velocity', 'damping_law', 'damping_law_lagged')"),
+                         "error: evaluate.py: argument --baseline: invalid choice: 'oracle' (choose from 'const_velocity', 'damping_law', 'damping_law_lagged', 'damping_law_identified')"),
         "arg-mpc": (_stage("mpc", "gru"), good, f"error: mpc.py: models.gru: no such model variant (known: {models})"),
         "arg-preprocess": (_stage("preprocess", "--fast"), good, "error: preprocess.py: unrecognized arguments: --fast"),
         "arg-report": (_stage("report", "extra"), good, "error: report.py: unrecognized arguments: extra"),

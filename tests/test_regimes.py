@@ -201,6 +201,26 @@ def test_ranking_metric_on_a_known_order(tmp_path):
     assert res["total"] is None and res["skipped"] == len(states)
 
 
+def test_identified_damping_law_on_exact_law_data(blocks):
+    """The identified baseline (LSTM-DL's prior alone) on exact damping-law data (no lag,
+    one Ka): the lag fitted on the train windows is 0 and it predicts as the damping law
+    given the trial's Ka, without being told Ka."""
+    from pipeline.models.lstm_dl import fit_lag_on_windows, DampingResidualLSTM
+
+    norm = Normalizer.load(blocks / "stats.json")
+    train = BlockWindows(blocks / "train.npz", 5, 3)
+    probe = DampingResidualLSTM(block_size=M)
+    probe.set_normalizer(norm, DT)
+    assert fit_lag_on_windows([probe], train) == pytest.approx(0.0, abs=1e-3)
+    identified = ev.identified_damping_law_predictor(norm, DT, train)
+    windows = BlockWindows(blocks / "test.npz", 5, 3)
+    hist, fut, _ = windows.batch(torch.arange(len(windows)))
+    with torch.inference_mode():
+        got = identified(hist, fut[..., 6:9])
+        law = ev.damping_law_predictor(norm, DT)(hist, fut[..., 6:9], windows.ka)
+    torch.testing.assert_close(got, law, rtol=1e-3, atol=1e-3)
+
+
 def test_lstm_dl_starts_as_the_damping_law_with_identified_ka(blocks):
     """Untrained (zero output layer) lstm_dl == the damping law with the trial's Ka: on exact
     damping-law data the Ka identified from the history is the true one."""

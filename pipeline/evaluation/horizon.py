@@ -56,12 +56,13 @@ from pipeline.data.datasets import BlocksFormatError, BlockWindows, load_split
 from pipeline.data.normalize import Normalizer
 from pipeline.models.damping_law import DampingLawPredictor
 from pipeline.models.io import list_seeds, load_model
+from pipeline.models.lstm_dl import DampingResidualLSTM, fit_lag_on_windows
 from pipeline.models.rollout import rollout  # the one multi-step prediction
 
 # m^2 -> mm^2
 MM2_PER_M2 = 1.0e6
 UNIT = "mm^2"
-BASELINES = ("const_velocity", "damping_law", "damping_law_lagged")
+BASELINES = ("const_velocity", "damping_law", "damping_law_lagged", "damping_law_identified")
 ROLES = ("seen", "unseen")
 REGIMES = ("tracking", "exploration")
 SPLIT_ARRAYS = ("blocks", "trial_start", "trial_id", "trial_class", "trial_role")
@@ -129,6 +130,17 @@ def lagged_damping_law_predictor(normalizer: Normalizer, dt: float) -> Predictor
         return law(history, lagged, ka)
 
     return predict
+
+
+def identified_damping_law_predictor(normalizer: Normalizer, dt: float, train_windows: BlockWindows) -> Predictor:
+    """The damping law with Ka identified per window from its history and the arm's velocity
+    lag fitted on ``train_windows`` (:func:`pipeline.models.lstm_dl.fit_lag_on_windows`):
+    LSTM-DL's prior alone, i.e. its untrained model.  The physics a learned residual has to
+    improve on; it needs no trial Ka (the recordings' commanded Ka is not what the arm does)."""
+    model = DampingResidualLSTM(block_size=train_windows.block_size)
+    model.set_normalizer(normalizer, dt)
+    fit_lag_on_windows([model], train_windows)
+    return model_predictor(model)
 
 
 # --------------------------------------------------------------------------- split files
@@ -464,6 +476,9 @@ def evaluate_variant(
         predictors = {-1: damping_law_predictor(normalizer, step_s)}
     elif name == "damping_law_lagged":
         predictors = {-1: lagged_damping_law_predictor(normalizer, step_s)}
+    elif name == "damping_law_identified":
+        train_windows = _windows(blocks_dir / "train.npz", history, params.train.horizon)
+        predictors = {-1: identified_damping_law_predictor(normalizer, step_s, train_windows)}
     else:
         predictors = {}
         for seed, d in _seed_dirs(params, name, models_dir).items():

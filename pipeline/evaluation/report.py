@@ -44,6 +44,7 @@ EVAL_BASELINE = ("const_velocity", "Constant velocity (baseline)")
 DAMPING_BASELINE = ("damping_law", "Damping law (baseline)")
 # the law given what the paper pairing gives a model: block h integrates block h-1's f_r
 LAGGED_BASELINE = ("damping_law_lagged", "Damping law with f_r one block late (baseline)")
+IDENTIFIED_BASELINE = ("damping_law_identified", "Damping law, Ka and lag identified: LSTM-DL's prior (baseline)")
 REGIMES = ("tracking", "exploration")
 RANKING_ROLES = ("seen", "unseen", "total")
 MPC_BASELINE = ("tracking", "Tracking controller (baseline)")
@@ -183,6 +184,7 @@ class RunFiles:
     test_horizon: Optional[int] = None
     damping_baseline: Optional[Variant] = None
     lagged_baseline: Optional[Variant] = None
+    identified_baseline: Optional[Variant] = None
     mpc_extra: List[Variant] = None  # type: ignore[assignment]  # damping-law MPC, oracle
     push: Optional[dict] = None  # metrics/mpc/push.json
     gifs: Dict[Tuple[str, str], Path] = field(default_factory=dict)  # (model, class) -> plots/mpc/<model>/<class>.gif
@@ -249,13 +251,19 @@ def load_run(params: Params, root: Path | str) -> RunFiles:
     )
     run.damping_baseline = variant(*DAMPING_BASELINE, baseline=True)
     run.lagged_baseline = variant(*LAGGED_BASELINE, baseline=True)
-    run.test_horizon = _test_horizon(variants + [eval_baseline, run.damping_baseline, run.lagged_baseline])
+    run.identified_baseline = variant(*IDENTIFIED_BASELINE, baseline=True)
+    run.test_horizon = _test_horizon(variants + [eval_baseline, *_physics_baselines(run)])
     return run
+
+
+def _physics_baselines(run: RunFiles) -> List[Variant]:
+    """The damping-law baselines the run has: the trial's Ka, f_r one block late, identified."""
+    return [b for b in (run.damping_baseline, run.lagged_baseline, run.identified_baseline) if b]
 
 
 def _eval_rows(run: RunFiles) -> List[Variant]:
     """The learned variants and the prediction baselines, in table order."""
-    return run.variants + [run.eval_baseline] + [b for b in (run.damping_baseline, run.lagged_baseline) if b]
+    return run.variants + [run.eval_baseline] + _physics_baselines(run)
 
 
 def package_versions() -> Dict[str, str]:
@@ -788,7 +796,7 @@ def claim_checks(run: RunFiles) -> List[Tuple[str, Optional[bool], str]]:
                 None if not cells else not lost,
                 "best in every cell" if cells and not lost else "; ".join(lost) or "no test MSE per regime"))
     # the learned models beat the baselines
-    for base in (run.eval_baseline, run.damping_baseline, run.lagged_baseline):
+    for base in (run.eval_baseline, run.damping_baseline, run.lagged_baseline, run.identified_baseline):
         if base is None:
             continue
         claim = f"The paper's variants predict better than {base.label.replace(' (baseline)', '')}"

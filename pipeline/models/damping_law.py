@@ -24,7 +24,7 @@ damping-law MPC.
 
 from __future__ import annotations
 
-from typing import Sequence, Union
+from typing import Optional, Sequence, Union
 
 import torch
 
@@ -67,7 +67,8 @@ def ka_tensor(ka: Gain, batch: Sequence[int], dtype: torch.dtype = torch.float64
 
 
 def damping_law_dp(f_s_held: torch.Tensor, u_prev: torch.Tensor, f_r: torch.Tensor,
-                   ka: torch.Tensor, dt: float) -> torch.Tensor:
+                   ka: torch.Tensor, dt: float, lag: float = 0.0,
+                   step_prev: Optional[torch.Tensor] = None) -> torch.Tensor:
     """The integration in physical units.
 
     Args:
@@ -76,6 +77,10 @@ def damping_law_dp(f_s_held: torch.Tensor, u_prev: torch.Tensor, f_r: torch.Tens
         f_r: ``K x H x M x 3`` reference forces of the predicted blocks (N), K == B or B == 1.
         ka: ``N x 3`` admittance gains (N = 1, B or K), m/(N s).
         dt: control period (s).
+        lag: ``c`` of a first-order velocity lag (:func:`lagged_steps`); 0 (the default): the
+            knife moves with the command at once, the law above.
+        step_prev: ``(1, B or K) x 3`` the last measured step's displacement (m), needed when
+            ``lag > 0``.
 
     Returns:
         ``K x H x M x 3`` relative displacements (m).
@@ -86,7 +91,29 @@ def damping_law_dp(f_s_held: torch.Tensor, u_prev: torch.Tensor, f_r: torch.Tens
     # command of the step before each block: the previous block's last step (history for h = 0)
     before = torch.cat([u_prev.expand(K, 3).unsqueeze(1), u[:, :-1, -1]], dim=1)  # K x H x 3
     steps = torch.cat([before.unsqueeze(2), u[:, :, :-1]], dim=2)  # K x H x M x 3
-    return dt * torch.cumsum(steps, dim=2)
+    if lag == 0.0:
+        return dt * torch.cumsum(steps, dim=2)
+    if step_prev is None:
+        raise ValueError("damping_law_dp: a velocity lag needs the last measured step (step_prev)")
+    return torch.cumsum(lagged_steps(dt * steps, step_prev, lag), dim=2)
+
+
+def lagged_steps(commanded: torch.Tensor, step_prev: torch.Tensor, lag: float) -> torch.Tensor:
+    """The steps of a knife whose velocity lags the command by a first-order filter:
+    ``s_n = c s_{n-1} + (1 - c) d_n`` (``c = exp(-dt / tau)``, tau the arm's velocity-loop
+    time constant), from the commanded steps ``d = dt u`` ``K x H x M x 3`` and the last
+    measured step ``s_{-1}`` ``(1 or K) x 3`` (m); returns ``K x H x M x 3`` steps (m).
+
+    Closed form ``s_n = c^{n+1} s_{-1} + (1 - c) sum_{j<=n} c^{n-j} d_j``: one ``HM x HM``
+    matrix product instead of a loop over the ``H M`` steps."""
+    K, H, M, _ = commanded.shape
+    n = torch.arange(H * M, dtype=torch.float64)
+    c = torch.tensor(float(lag), dtype=torch.float64)
+    power = n.unsqueeze(1) - n.unsqueeze(0)  # HM x HM: n - j
+    decay = torch.where(power >= 0, c ** power.clamp_min(0), torch.zeros((), dtype=torch.float64))
+    forced = torch.einsum("nj,kjd->knd", (1.0 - c) * decay, commanded.reshape(K, H * M, 3))
+    free = (c ** (n + 1)).view(1, -1, 1) * step_prev.reshape(-1, 1, 3)
+    return (forced + free).reshape(K, H, M, 3)
 
 
 class DampingLawPredictor:

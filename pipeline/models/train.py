@@ -53,6 +53,7 @@ from pipeline.data.normalize import Normalizer
 from pipeline.models.early_stopping import early_stopping_callbacks
 from pipeline.models.curriculum import Curriculum, phases_for
 from pipeline.models.io import save_model
+from pipeline.models.lstm_dl import fit_lag_on_windows
 from pipeline.models.ensemble import SeedEnsemble
 from pipeline.models.module import DynamicsModule
 from pipeline.models.registry import build_model
@@ -311,6 +312,7 @@ def train_group(
             if hasattr(model, "set_normalizer"):  # structured variants compute their prior in physical units
                 model.set_normalizer(Normalizer.load(blocks_dir / "stats.json"), 1.0 / params.sim.control_hz)
             members.append(model)
+        lag = fit_lag_on_windows(members, train_set) if cfg.velocity_lag else None
         pl.seed_everything(seeds[0], workers=True, verbose=False)
         ensemble = SeedEnsemble(members)
         module = DynamicsModule(ensemble, curriculum.phases[0].lr, curriculum.phases[0].weight_decay, H, seeds)
@@ -342,6 +344,7 @@ def train_group(
             "train_loss": final["train_loss"], "epochs": curriculum.total_epochs,
             "train_windows": len(train_set), "val_windows": len(val_set),
             "seconds": seconds, "resumed": resumed,
+            **({"velocity_lag": lag} if lag is not None else {}),
         }
         info = {
             "name": name, "label": cfg.label or name, "seed": seed, "M": train_set.block_size,
