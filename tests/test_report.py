@@ -120,7 +120,8 @@ def test_tables_carry_the_numbers_of_the_files(tmp_path, params):
     assert t2[labels["lstm_c"]][:3] == ["not run"] * 3  # missing file: not invented
     # the order of the rows is the params order, baseline last
     table_rows = [r[0] for r in [t for t in parse_tables(md) if "Seen (mm^2)" in t[0]][0][1:]]
-    assert table_rows == [labels[n] for n in params.models] + [rp.EVAL_BASELINE[1], rp.DAMPING_BASELINE[1], rp.LAGGED_BASELINE[1]]
+    baselines = [rp.EVAL_BASELINE, rp.DAMPING_BASELINE, rp.LAGGED_BASELINE, rp.IDENTIFIED_BASELINE]
+    assert table_rows == [labels[n] for n in params.models] + [label for _, label in baselines]
 
     curve = find_table(md, "h (blocks)", "(mm^2)")
     col = curve["header"].index(f"{labels['lstm_lr_c']} (mm^2)") - 1

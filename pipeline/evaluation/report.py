@@ -736,6 +736,12 @@ def _mse(v: Variant, regime: str, role: str, h: str) -> Optional[float]:
     return None if cell is None else float(cell)
 
 
+def _dips(curve: Optional[Sequence[float]]) -> List[str]:
+    """Where an MSE-vs-horizon curve falls from one block to the next: ``["h1 a > h2 b", ...]``."""
+    c = list(curve or [])
+    return [f"h{i + 1} {fmt(c[i])} > h{i + 2} {fmt(c[i + 1])}" for i in range(len(c) - 1) if c[i + 1] < c[i]]
+
+
 def prediction_target_checks(run: RunFiles) -> List[Dict[str, Any]]:
     """Issue #12's prediction targets for every learned variant, from the evaluate files:
     better than constant velocity and the damping law at h1 and hH on seen and unseen classes
@@ -762,9 +768,15 @@ def prediction_target_checks(run: RunFiles) -> List[Dict[str, Any]]:
                                                                                   if lost else ""),
             (not lost) if cells and bases else None)
         curve = v.evaluate.get("val_mse_by_horizon_mm2")
-        dips = [f"h{i + 1} {fmt(curve[i])} > h{i + 2} {fmt(curve[i + 1])}"
-                for i in range(len(curve or []) - 1) if curve[i + 1] < curve[i]]
-        add("validation MSE grows with the horizon", "; ".join(dips) or "monotone", None if not curve else not dips)
+        dips = _dips(curve)
+        # per regime too: a dip only in tracking is the feedback in the future f_r (block h-1's
+        # f_r, an input from h = 2 on, carries p_{h-1})
+        by_regime = v.evaluate.get("val_mse_by_regime_mm2") or {}
+        regime_text = "; ".join(f"{r}: {', '.join(_dips(by_regime[r])) or 'monotone'}"
+                                for r in REGIMES if by_regime.get(r))
+        add("validation MSE grows with the horizon",
+            f"{'; '.join(dips) or 'monotone'}" + (f" (per regime: {regime_text})" if regime_text else ""),
+            None if not curve else not dips)
         r = v.evaluate.get("ranking_spearman") or {}
         seen, unseen = r.get("seen"), r.get("unseen")
         add("ranking Spearman >= 0.8 seen, >= 0.6 unseen (best variant, LSTM-lr-c)",
@@ -814,9 +826,7 @@ def claim_checks(run: RunFiles) -> List[Tuple[str, Optional[bool], str]]:
     dips = []
     for v in run.variants:
         curve = (v.evaluate or {}).get("val_mse_by_horizon_mm2")
-        if curve:
-            dips += [f"{v.label} h{i + 1} {fmt(curve[i])} > h{i + 2} {fmt(curve[i + 1])}"
-                     for i in range(len(curve) - 1) if curve[i + 1] < curve[i]]
+        dips += [f"{v.label} {d}" for d in _dips(curve)]
     out.append(("The validation error grows with the horizon (Fig. 3)",
                 None if not any((v.evaluate or {}).get("val_mse_by_horizon_mm2") for v in run.variants) else not dips,
                 "; ".join(dips) or "monotone for every variant"))
