@@ -109,6 +109,11 @@ def test_ensemble_resume_matches_uninterrupted(tmp_path, blocks_dir, params):
             assert (tmp_path / "part" / f"m{s}" / name).read_bytes() == (tmp_path / "full" / f"m{s}" / name).read_bytes()
         assert read_curve(tmp_path / "part" / f"live{s}") == read_curve(tmp_path / "full" / f"live{s}")
     assert full[3]["curve"] != full[1]["curve"]  # two different members
+    # the prior's velocity lag: one number for the data set, the same in every member and run
+    lags = {full[s]["velocity_lag"] for s in (3, 1)} | {resumed[s]["velocity_lag"] for s in (3, 1)}
+    assert len(lags) == 1 and 0.0 <= lags.pop() <= 0.95
+    model, info = load_model(tmp_path / "full" / "m3")
+    assert float(model.lag) == info["metrics"]["velocity_lag"] == full[3]["velocity_lag"]
 
 
 def test_early_stop_keeps_the_checkpoint(tmp_path, blocks_dir, params):
