@@ -686,6 +686,59 @@ stages:
     outs:
       - plots/mpc/damping_law
 
+  mpc_damping_law_identified:  # the MPC with LSTM-DL's prior alone: Ka identified, the velocity lag fitted on train
+    cmd: python stages/mpc.py --baseline damping_law_identified
+    deps:
+      - stages/mpc.py
+      - pipeline/__init__.py
+      - pipeline/atomic.py
+      - pipeline/config.py
+      - pipeline/control
+      - pipeline/data/__init__.py
+      - pipeline/data/blocks.py
+      - pipeline/data/datasets.py
+      - pipeline/data/normalize.py
+      - pipeline/data/tracking.py
+      - pipeline/data/trial.py
+      - pipeline/errors.py
+      - pipeline/evaluation/__init__.py
+      - pipeline/evaluation/animation.py
+      - pipeline/evaluation/closed_loop.py
+      - pipeline/evaluation/sawing.py
+      - pipeline/models/__init__.py
+      - pipeline/models/base.py
+      - pipeline/models/damping_law.py
+      - pipeline/models/io.py
+      - pipeline/models/lstm.py
+      - pipeline/models/lstm_dl.py
+      - pipeline/models/registry.py
+      - pipeline/models/rnn.py
+      - pipeline/models/rollout.py
+      - pipeline/mpc
+      - pipeline/seeding.py
+      - pipeline/sim/__init__.py
+      - pipeline/sim/env.py
+      - pipeline/sim/force_law.py
+      - pipeline/sim/knife.py
+      - pipeline/sim/objects.py
+      - pipeline/sim/robot.py
+      - pipeline/sim/sensor.py
+      - pipeline/sim/world.py
+      - data/blocks/stats.json
+      - data/blocks/train.npz
+    params:
+      - mpc
+      - sim
+      - classes
+      - preprocess.history_blocks
+      - preprocess.block_size
+      - train.num_threads
+      - train.horizon
+    metrics:
+      - metrics/mpc/damping_law_identified.json
+    outs:
+      - plots/mpc/damping_law_identified
+
   report:
     cmd: python stages/report.py
     deps:

@@ -5,6 +5,7 @@
     python stages/mpc.py --baseline oracle       # the planner scored by the simulator (slow)
     python stages/mpc.py --baseline push         # constant pushes f_r = (X stiffness, 0, F), F in mpc.push.forces
     python stages/mpc.py --baseline damping_law  # the MPC with the damping-law model (no learning)
+    python stages/mpc.py --baseline damping_law_identified  # ... with Ka identified, the lag fitted (LSTM-DL's prior)
 
 A model variant runs once per seed of train.seeds (models/NAME/seed<s>): mean ± std over seeds.
 
@@ -28,7 +29,7 @@ def main() -> None:
     parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     group = parser.add_mutually_exclusive_group(required=True)
     group.add_argument("name", nargs="?", help="model variant (a key of params.models)")
-    group.add_argument("--baseline", choices=("tracking", "oracle", "push", "damping_law"), help="run a baseline controller instead")
+    group.add_argument("--baseline", choices=("tracking", "oracle", "push", "damping_law", "damping_law_identified"), help="run a baseline controller instead")
     args = parser.parse_args()
     params = load_params()
     if args.name is not None and args.name not in params.models:

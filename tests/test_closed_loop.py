@@ -211,6 +211,24 @@ def test_damping_law_mpc_runs_the_same_trials_without_a_model(params, tmp_path):
     assert r.f_r_z.mean() > 0.8 * params.mpc.sampling.fz[1] and r.p_z[-1] < r.p_z[0]
 
 
+def test_identified_law_mpc_fits_its_lag_on_the_train_blocks(params, tmp_path):
+    """The MPC with LSTM-DL's prior alone: no model file, no trial Ka; the velocity lag is
+    fitted on the train blocks beside the statistics, and without them it stops first."""
+    from conftest import make_blocks_dir
+
+    blocks = make_blocks_dir(tmp_path / "data")
+    short = dataclasses.replace(params, mpc=dataclasses.replace(params.mpc, timeout_s=0.5))
+    (r,) = run_closed_loop(short, "damping_law_identified", None, classes=["eggplant"], trials_per_class=1,
+                           workers=1, stats_path=blocks / "stats.json")
+    spec = plan_trials(short, ["eggplant"], 1)[0]
+    assert r.controller == "damping_law_identified" and r.seed == spec.seed and r.size == spec.size
+    assert r.n_decisions == -(-len(r.t) // params.preprocess.block_size) and r.p_z[-1] < r.p_z[0]
+    (blocks / "train.npz").unlink()
+    with pytest.raises(FileNotFoundError, match="train.npz: no training blocks"):
+        run_closed_loop(short, "damping_law_identified", None, classes=["eggplant"], trials_per_class=1,
+                        workers=1, stats_path=blocks / "stats.json")
+
+
 def _hold(params, force, seconds=3.0):
     """Press f_r,z = force through the damping law on an uncuttable eggplant; the outcome."""
     from pipeline.control.damping import damping_command

@@ -60,8 +60,9 @@ from pipeline.evaluation.animation import write_trial_gifs
 from pipeline.mpc.cost import cutting_cost
 from pipeline.seeding import stable_seed
 
-CONTROLLERS = ("mpc", "tracking", "oracle", "damping_law", "push")
-MODEL_CONTROLLERS = ("mpc", "damping_law")  # planners scored by a predictor: need data/blocks/stats.json
+CONTROLLERS = ("mpc", "tracking", "oracle", "damping_law", "damping_law_identified", "push")
+# planners scored by a predictor: need data/blocks/stats.json (and the identified law data/blocks/train.npz)
+MODEL_CONTROLLERS = ("mpc", "damping_law", "damping_law_identified")
 METRIC_KEYS = ("success_rate", "mean_cost", "time_to_cut_s", "saw_amplitude_mm", "saw_reversals",
                "lateral_travel_per_mm", "trials")
 TRAJECTORY_COLUMNS = ("class", "trial", "t", "p_y", "p_z", "f_r_y", "f_r_z")
@@ -230,6 +231,20 @@ def damping_law_predictor(params: Params, normalizer):
     return predict
 
 
+def _identified_law(params: Params, normalizer, stats_path: Optional[Path]):
+    """LSTM-DL's prior alone (:func:`pipeline.models.lstm_dl.identified_damping_law`) as the
+    MPC's model: Ka identified at every decision from the history, the velocity lag fitted on
+    the training windows next to ``stats_path`` -- the same number the evaluation fits."""
+    from pipeline.data.datasets import BlockWindows
+    from pipeline.models.lstm_dl import identified_damping_law
+
+    train = (Path(stats_path) if stats_path is not None else DEFAULT_STATS).parent / "train.npz"
+    if not train.exists():
+        raise FileNotFoundError(f"{train}: no training blocks to fit the velocity lag on (run the preprocess stage)")
+    windows = BlockWindows(train, params.preprocess.history_blocks, params.train.horizon)
+    return identified_damping_law(normalizer, 1.0 / params.sim.control_hz, windows)
+
+
 class TrialRunner:
     """Runs trials of one controller in this process: one env, the model loaded once."""
 
@@ -249,6 +264,8 @@ class TrialRunner:
             self.model = _load_learned_model(params, model_dir)
         elif controller == "damping_law":
             self.predictor = damping_law_predictor(params, self.normalizer)
+        elif controller == "damping_law_identified":
+            self.model = _identified_law(params, self.normalizer, stats_path)
         self._env = None
 
     @property

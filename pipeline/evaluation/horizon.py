@@ -56,7 +56,7 @@ from pipeline.data.datasets import BlocksFormatError, BlockWindows, load_split
 from pipeline.data.normalize import Normalizer
 from pipeline.models.damping_law import DampingLawPredictor
 from pipeline.models.io import list_seeds, load_model
-from pipeline.models.lstm_dl import DampingResidualLSTM, fit_lag_on_windows
+from pipeline.models.lstm_dl import identified_damping_law
 from pipeline.models.rollout import rollout  # the one multi-step prediction
 
 # m^2 -> mm^2
@@ -134,13 +134,10 @@ def lagged_damping_law_predictor(normalizer: Normalizer, dt: float) -> Predictor
 
 def identified_damping_law_predictor(normalizer: Normalizer, dt: float, train_windows: BlockWindows) -> Predictor:
     """The damping law with Ka identified per window from its history and the arm's velocity
-    lag fitted on ``train_windows`` (:func:`pipeline.models.lstm_dl.fit_lag_on_windows`):
+    lag fitted on ``train_windows`` (:func:`pipeline.models.lstm_dl.identified_damping_law`):
     LSTM-DL's prior alone, i.e. its untrained model.  The physics a learned residual has to
     improve on; it needs no trial Ka (the recordings' commanded Ka is not what the arm does)."""
-    model = DampingResidualLSTM(block_size=train_windows.block_size)
-    model.set_normalizer(normalizer, dt)
-    fit_lag_on_windows([model], train_windows)
-    return model_predictor(model)
+    return model_predictor(identified_damping_law(normalizer, dt, train_windows))
 
 
 # --------------------------------------------------------------------------- split files

@@ -50,7 +50,9 @@ RANKING_ROLES = ("seen", "unseen", "total")
 MPC_BASELINE = ("tracking", "Tracking controller (baseline)")
 PAPER_VARIANTS = ("rnn", "lstm", "lstm_c", "lstm_lr_c")  # the paper's Table II; others are ours
 PAPER_BEST = "lstm_lr_c"  # the paper's best predictor
-MPC_EXTRA = (("damping_law", "Damping-law MPC (no learning)"), ("oracle", "Oracle (simulator-scored planner)"))
+MPC_EXTRA = (("damping_law", "Damping-law MPC (no learning)"),
+             ("damping_law_identified", "Identified damping-law MPC: LSTM-DL's prior (no learning)"),
+             ("oracle", "Oracle (simulator-scored planner)"))
 PUSH_FILE = ("push", "Best constant push (per class)")
 PACKAGES = ("torch", "lightning", "pybullet", "dvc", "optuna")
 MPC_METRICS = (

@@ -166,3 +166,14 @@ class DampingResidualLSTM(LSTMDynamics):
         step_prev = dp_hist[:, -1, -1] - dp_hist[:, -1, -2]  # B x 3: the last measured step
         dp = damping_law_dp(f_s[:, -1], u_prev, self._phys(future_f_r, _FR), k, dt, lag, step_prev)
         return ((dp - self.feature_mean[_DP]) / self.feature_std[_DP]).to(history.dtype)
+
+
+def identified_damping_law(normalizer: Normalizer, dt: float, train_windows: BlockWindows) -> DampingResidualLSTM:
+    """LSTM-DL's prior alone, as a model: the damping law with Ka identified per window from
+    its history and the arm's velocity lag fitted on ``train_windows`` (its residual is zero:
+    an untrained ``lstm_dl``), in eval mode.  The physics-only predictor of the evaluation and
+    the MPC (``damping_law_identified``)."""
+    model = DampingResidualLSTM(block_size=train_windows.block_size)
+    model.set_normalizer(normalizer, dt)
+    fit_lag_on_windows([model], train_windows)
+    return model.eval()
