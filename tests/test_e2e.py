@@ -61,7 +61,7 @@ def test_report_holds_this_runs_numbers(project):
         row = [fmt(o["trials"])] + [fmt_mean_std(o.get(k), o.get(f"{k}_std")) for k, _ in MPC_METRICS]
         assert f"| {label} | {' | '.join(row)} |" in report, (model, row)
     # every input of the report exists, but the oracle's: it is off by default (mpc.oracle, slow)
-    oracle = rp.MPC_EXTRA[1][1]
+    oracle = dict(rp.MPC_EXTRA)["oracle"]
     missing = [line for line in report.splitlines() if rp.NOT_RUN in line and not line.startswith("Every number")]
     assert missing and all(oracle in line for line in missing), [m for m in missing if oracle not in m]
 
