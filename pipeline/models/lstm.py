@@ -60,10 +60,11 @@ class LSTMDynamics(BlockDynamics):
     def fast_layers(self) -> Tuple[nn.Linear, nn.Linear]:
         return self.input_layer, self.output_layer
 
-    def fast_weights(self) -> List[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    def fast_weights(self) -> "FastCells":
         """Per layer ``(W_ih: 4H x in, W_hh: 4H x H, b_ih + b_hh: 4H x 1)``, the gate rows
         reordered from ``nn.LSTM``'s (i, f, g, o) to (i, f, o, g): the three sigmoid gates
-        are then one contiguous block of rows."""
+        are then one contiguous block of rows; with the cells' gate buffers
+        (:class:`FastCells`)."""
         n = self.hidden_size
         order = torch.cat([torch.arange(0, 2 * n), torch.arange(3 * n, 4 * n), torch.arange(2 * n, 3 * n)])
         cells = []
@@ -73,7 +74,7 @@ class LSTMDynamics(BlockDynamics):
                 for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
             )
             cells.append((w_ih[order].contiguous(), w_hh[order].contiguous(), (b_ih + b_hh)[order].unsqueeze(1)))
-        return cells
+        return FastCells(cells, n)
 
     def fast_state(self, state: State, batch: int) -> FastState:
         if state is None:
@@ -82,17 +83,23 @@ class LSTMDynamics(BlockDynamics):
         h, c = state  # layers x B x H each
         return [(h[layer].t(), c[layer].t()) for layer in range(self.num_layers)]
 
-    def fast_step(self, weights, a: torch.Tensor, state: FastState) -> Tuple[torch.Tensor, FastState]:
+    def fast_step(self, weights: "FastCells", a: torch.Tensor, state: FastState) -> Tuple[torch.Tensor, FastState]:
         """``tanh`` then the stacked LSTM cells, feature-major (``a: 9M x K``, state ``H x B``):
         ``nn.LSTM``'s cell equations with the gates computed as ``W_ih x + W_hh h + b``."""
         x = torch.tanh(a)
+        K = x.shape[1]
+        gates = weights.gates(K)
         new: FastState = []
-        for (w_ih, w_hh, b), (h, c) in zip(weights, state):
-            x, c = self._cell(torch.addmm(torch.addmm(b, w_hh, h), w_ih, x), c)
+        for (w_ih, w_hh, b), (h, c) in zip(weights.cells, state):
+            if h.shape[1] == K:  # the same sums as addmm(addmm(b, W_hh h), W_ih x), in the buffer
+                torch.addmm(b, w_hh, h, out=gates.all).addmm_(w_ih, x)
+            else:  # a batch-1 state broadcast against the K columns of x
+                torch.addmm(torch.addmm(b, w_hh, h), w_ih, x, out=gates.all)
+            x, c = gates.cell(c)
             new.append((x, c))
         return x, new
 
-    def fast_sequence(self, weights, a: torch.Tensor, n: int,
+    def fast_sequence(self, weights: "FastCells", a: torch.Tensor, n: int,
                       state: Optional[FastState] = None) -> Tuple[torch.Tensor, FastState]:
         """:meth:`fast_step` over ``n`` blocks, layer by layer: a layer's input part of the
         gates, ``W_ih x + b``, is one product for all ``n`` blocks (it does not depend on the
@@ -100,32 +107,25 @@ class LSTMDynamics(BlockDynamics):
         state (``state=None``) the first block's ``W_hh h`` and ``f c`` vanish and are skipped."""
         B = a.shape[1] // n
         x = torch.tanh(a)  # D x (n B)
+        gates = weights.gates(B)
         new: FastState = []
-        last = len(weights) - 1
-        for layer, (w_ih, w_hh, b) in enumerate(weights):
+        last = len(weights.cells) - 1
+        for layer, (w_ih, w_hh, b) in enumerate(weights.cells):
             pre = torch.addmm(b, w_ih, x)  # 4H x (n B): every block's input gates
             hs = []
             for i in range(n):
-                gates = pre[:, i * B : (i + 1) * B]
+                block = pre[:, i * B : (i + 1) * B]
                 if state is None and i == 0:
-                    h, c = self._cell(gates, None)
+                    gates.all.copy_(block)
+                    h, c = gates.cell(None)
                 else:
-                    h, c = self._cell(torch.addmm(gates, w_hh, h if i else state[layer][0]),
-                                      c if i else state[layer][1])
+                    torch.addmm(block, w_hh, h if i else state[layer][0], out=gates.all)
+                    h, c = gates.cell(c if i else state[layer][1])
                 hs.append(h)
             new.append((h, c))
             if layer < last:
                 x = torch.cat(hs, dim=1)  # H x (n B): the next layer's input
         return h, new
-
-    def _cell(self, gates: torch.Tensor, c: Optional[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
-        """The cell update from the pre-activation gates ``4H x K`` (rows (i, f, o, g)) and
-        the cell state ``c: H x K`` (or ``H x 1``; ``None``: zero) -> ``(h, c)``, each ``H x K``."""
-        n = self.hidden_size
-        gates[: 3 * n].sigmoid_()
-        i, f, o, g = gates.tensor_split(4)
-        c = torch.mul(i, g.tanh_()) if c is None else torch.mul(f, c).addcmul_(i, g.tanh_())
-        return torch.tanh(c).mul_(o), c
 
     def sizes(self) -> Dict[str, Any]:
         return {"hidden_size": self.hidden_size, "num_layers": self.num_layers, "pairing": self.pairing}
@@ -136,3 +136,43 @@ class LSTMDynamics(BlockDynamics):
             "transition": list(self.lstm.parameters()),
             "decoder": list(self.output_layer.parameters()),
         }
+
+
+class GateBuffer:
+    """The pre-activation gates ``4H x K`` (rows (i, f, o, g)) of one cell update, written
+    in place by the caller (``all``), and views of its parts made once: the cell update
+    then costs no slicing."""
+
+    def __init__(self, hidden: int, batch: int, dtype: torch.dtype) -> None:
+        self.all = torch.empty(4 * hidden, batch, dtype=dtype)  # 4H x K
+        self.sigmoid = self.all[: 3 * hidden]  # 3H x K: i, f, o
+        self.i, self.f, self.o, self.g = self.all.tensor_split(4)  # H x K each
+
+    def cell(self, c: Optional[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The cell update from the gates in :attr:`all` and the cell state ``c: H x K``
+        (or ``H x 1``; ``None``: zero) -> ``(h, c)``, each a new ``H x K`` tensor."""
+        self.sigmoid.sigmoid_()
+        g = self.g.tanh_()
+        c = torch.mul(self.i, g) if c is None else torch.mul(self.f, c).addcmul_(self.i, g)
+        return torch.tanh(c).mul_(self.o), c
+
+
+class FastCells:
+    """:meth:`LSTMDynamics.fast_weights`: the reordered cell weights ``cells`` (per layer
+    ``(W_ih, W_hh, b)``) and one :class:`GateBuffer` per batch width (and grad mode: a
+    buffer made under ``torch.inference_mode()`` cannot be written outside it), reused by
+    every cell update of every layer (each update reads its gates before the next writes)."""
+
+    def __init__(self, cells: List[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]], hidden: int) -> None:
+        self.cells = cells
+        self.hidden = hidden
+        self._buffers: Dict[Tuple[int, bool], GateBuffer] = {}
+
+    def gates(self, batch: int) -> GateBuffer:
+        key = (batch, torch.is_inference_mode_enabled())
+        buf = self._buffers.get(key)
+        if buf is None:
+            if len(self._buffers) >= 16:  # validation's last, smaller batches: keep it bounded
+                self._buffers.clear()
+            buf = self._buffers[key] = GateBuffer(self.hidden, batch, self.cells[0][0].dtype)
+        return buf
