@@ -97,10 +97,12 @@ class BlockDynamics(nn.Module):
         fast step's feature-major state, per layer ``hidden x B``."""
         raise NotImplementedError
 
-    def fast_step(self, weights: Any, a: torch.Tensor, state: FastState) -> Tuple[torch.Tensor, FastState]:
+    def fast_step(self, weights: Any, a: torch.Tensor, state: FastState,
+                  out: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, FastState]:
         """One block of ``core``, feature-major: ``a: D x K`` the first layer's output
         (before its activation) -> ``(u: E x K`` the last layer's input, the new state).
-        A state of batch 1 broadcasts against ``K``."""
+        A state of batch 1 broadcasts against ``K``.  ``out`` (``E x K``): write ``u`` there
+        (the rollout's step buffer) and return it."""
         raise NotImplementedError
 
     def fast_sequence(self, weights: Any, a: torch.Tensor, n: int,

@@ -83,19 +83,21 @@ class LSTMDynamics(BlockDynamics):
         h, c = state  # layers x B x H each
         return [(h[layer].t(), c[layer].t()) for layer in range(self.num_layers)]
 
-    def fast_step(self, weights: "FastCells", a: torch.Tensor, state: FastState) -> Tuple[torch.Tensor, FastState]:
+    def fast_step(self, weights: "FastCells", a: torch.Tensor, state: FastState,
+                  out: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, FastState]:
         """``tanh`` then the stacked LSTM cells, feature-major (``a: 9M x K``, state ``H x B``):
         ``nn.LSTM``'s cell equations with the gates computed as ``W_ih x + W_hh h + b``."""
         x = torch.tanh(a)
         K = x.shape[1]
         gates = weights.gates(K)
         new: FastState = []
-        for (w_ih, w_hh, b), (h, c) in zip(weights.cells, state):
+        last = len(weights.cells) - 1
+        for layer, ((w_ih, w_hh, b), (h, c)) in enumerate(zip(weights.cells, state)):
             if h.shape[1] == K:  # the same sums as addmm(addmm(b, W_hh h), W_ih x), in the buffer
                 torch.addmm(b, w_hh, h, out=gates.all).addmm_(w_ih, x)
             else:  # a batch-1 state broadcast against the K columns of x
                 torch.addmm(torch.addmm(b, w_hh, h), w_ih, x, out=gates.all)
-            x, c = gates.cell(c)
+            x, c = gates.cell(c, out if layer == last else None)
             new.append((x, c))
         return x, new
 
@@ -113,8 +115,7 @@ class LSTMDynamics(BlockDynamics):
         for layer, (w_ih, w_hh, b) in enumerate(weights.cells):
             pre = torch.addmm(b, w_ih, x)  # 4H x (n B): every block's input gates
             hs = []
-            for i in range(n):
-                block = pre[:, i * B : (i + 1) * B]
+            for i, block in enumerate(pre.tensor_split(n, dim=1)):  # 4H x B each
                 if state is None and i == 0:
                     gates.all.copy_(block)
                     h, c = gates.cell(None)
@@ -148,13 +149,14 @@ class GateBuffer:
         self.sigmoid = self.all[: 3 * hidden]  # 3H x K: i, f, o
         self.i, self.f, self.o, self.g = self.all.tensor_split(4)  # H x K each
 
-    def cell(self, c: Optional[torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+    def cell(self, c: Optional[torch.Tensor], out: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor]:
         """The cell update from the gates in :attr:`all` and the cell state ``c: H x K``
-        (or ``H x 1``; ``None``: zero) -> ``(h, c)``, each a new ``H x K`` tensor."""
+        (or ``H x 1``; ``None``: zero) -> ``(h, c)``, each a new ``H x K`` tensor (``h``
+        written into ``out`` when given)."""
         self.sigmoid.sigmoid_()
         g = self.g.tanh_()
         c = torch.mul(self.i, g) if c is None else torch.mul(self.f, c).addcmul_(self.i, g)
-        return torch.tanh(c).mul_(self.o), c
+        return torch.tanh(c, out=out).mul_(self.o), c
 
 
 class FastCells:

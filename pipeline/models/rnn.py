@@ -89,7 +89,8 @@ class RNNDynamics(BlockDynamics):
             return [(self.encoder[0].weight.new_zeros(self.hidden_size, batch),)] * self.num_layers
         return [(state[layer].t(),) for layer in range(self.num_layers)]
 
-    def fast_step(self, weights, a: torch.Tensor, state: FastState) -> Tuple[torch.Tensor, FastState]:
+    def fast_step(self, weights, a: torch.Tensor, state: FastState,
+                  out: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, FastState]:
         """The encoder after its first layer, the tanh cells and the decoder before its last
         layer, feature-major (``a: 9M x K``, state ``H x B``)."""
         x = torch.tanh(a)
@@ -101,7 +102,7 @@ class RNNDynamics(BlockDynamics):
             new.append((x,))
         for w, b in weights["decoder"]:
             x = torch.addmm(b, w, x).tanh_()
-        return x, new
+        return (x if out is None else out.copy_(x)), new
 
     def sizes(self) -> Dict[str, Any]:
         return {"hidden_size": self.hidden_size, "num_layers": self.num_layers, "pairing": self.pairing}

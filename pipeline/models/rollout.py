@@ -43,8 +43,8 @@ them for both archs and every branch); training's gradients always take the auto
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass
-from typing import Any, List, Optional, Tuple
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Tuple
 
 import torch
 
@@ -169,6 +169,23 @@ class _FastWeights:
     w_out_t: torch.Tensor  # E x 3M: the last layer, transposed
     b_out: torch.Tensor  # 3M: its bias
     core: Any  # the model's fast_weights()
+    steps: Dict[Tuple[Any, ...], "_StepInputs"] = field(default_factory=dict)  # by (K, H, F, inference mode)
+
+
+class _StepInputs:
+    """The recursive steps' inputs, written in place: ``H + 1`` slots ``(E + F) x K``
+    (``F`` = 3 for a block-held ``f_r``, else ``3M``), slot ``j`` = ``[u; f_r_j]``.  The
+    block's ``f_r`` sits in slot ``j``'s lower rows for every ``j < H``; step ``h``'s output
+    ``u_h`` goes into slot ``h + o`` (``o`` = 0 for the ``paper`` pairing, 1 for ``next``),
+    so the product of a step reads its ``[u; f_r]`` as one slot (no concatenation) and
+    ``u_0 .. u_{H-1}`` are one ``H x E x K`` block for the last layer."""
+
+    def __init__(self, K: int, H: int, E: int, F: int, dtype: torch.dtype) -> None:
+        self.all = torch.empty(H + 1, E + F, K, dtype=dtype)
+        self.f_r = self.all[:H, E:]  # H x F x K
+        self.slots = list(self.all.unbind(0))  # (E + F) x K each
+        self.u = [slot[:E] for slot in self.slots]  # E x K each
+        self.u_blocks = (self.all[:H, :E], self.all[1:, :E])  # H x E x K: u_h by pairing offset o
 
 
 _WEIGHTS: "weakref.WeakKeyDictionary[BlockDynamics, _FastWeights]" = weakref.WeakKeyDictionary()
@@ -214,6 +231,18 @@ def _fast_weights(model: BlockDynamics) -> _FastWeights:
     return fw
 
 
+def _step_inputs(fw: _FastWeights, K: int, H: int, E: int, F: int, dtype: torch.dtype) -> _StepInputs:
+    """The cached :class:`_StepInputs` of this shape (a buffer made under
+    ``torch.inference_mode()`` cannot be written outside it: the mode is in the key)."""
+    key = (K, H, F, dtype, torch.is_inference_mode_enabled())
+    x = fw.steps.get(key)
+    if x is None:
+        if len(fw.steps) >= 16:  # validation's last, smaller batches: keep it bounded
+            fw.steps.clear()
+        x = fw.steps[key] = _StepInputs(K, H, E, F, dtype)
+    return x
+
+
 def _encode_history(model: BlockDynamics, fw: "_FastWeights", history: torch.Tensor,
                     paper: bool) -> Tuple[FastState, Optional[torch.Tensor]]:
     """The recurrent state after the history (``B x L x M x 9``), feature-major, by the
@@ -257,28 +286,30 @@ def _rollout_fast(model: BlockDynamics, history: torch.Tensor, future_f_r: torch
     if future_f_r.stride(2) == 0:
         # f_r held over each block (an expanded K x H x 1 x 3, the MPC's candidates): the
         # M steps share their f_r, so the first layer sees Σ_m W_fr[m] f_r
-        fr_t = future_f_r[:, :, 0].permute(1, 2, 0).contiguous()  # H x 3 x K
+        fr = future_f_r[:, :, 0].permute(1, 2, 0)  # H x 3 x K
         w_fr, w_fb_fr = fw.w_fr_block, fw.w_fb_fr_block
     else:
-        fr_t = future_f_r.reshape(K, H, 3 * M).permute(1, 2, 0).contiguous()  # H x 3M x K
+        fr = future_f_r.reshape(K, H, 3 * M).permute(1, 2, 0)  # H x 3M x K
         w_fr, w_fb_fr = fw.w_fr, fw.w_fb_fr
+    E = fw.w_out_t.shape[0]
+    x = _step_inputs(fw, K, H, E, fr.shape[1], history.dtype)
+    x.f_r.copy_(fr)
+    slots, u_out = x.slots, x.u
     if paper:
         # the history's last step predicted block 0; predicted block h >= 1 gets f_r of block h-1
-        u = u_hist.expand(-1, K) if B != K else u_hist  # E x K
-        us = [u]
+        u_out[0].copy_(u_hist)  # E x K (E x 1 broadcast)
         for h in range(1, H):
-            a = torch.addmm(held, w_fb_fr, torch.cat([u, fr_t[h - 1]]))
-            u, state = model.fast_step(fw.core, a, state)
-            us.append(u)
+            a = torch.addmm(held, w_fb_fr, slots[h - 1])  # [u_{h-1}; f_r_{h-1}]
+            _, state = model.fast_step(fw.core, a, state, out=u_out[h])
+        u_blocks = x.u_blocks[0]
     else:
         # block 0 is fed the measured Δp: W_dp Δp = W_dp (Δp - b_out) + W_dp b_out (in held)
         dp_t = last[..., _DP].reshape(B, 3 * M).t()  # 3M x B
-        a = torch.addmm(held + fw.w_dp @ (dp_t - fw.b_out.unsqueeze(1)), w_fr, fr_t[0])  # D x K
-        us = []
+        a = torch.addmm(held + fw.w_dp @ (dp_t - fw.b_out.unsqueeze(1)), w_fr, x.f_r[0])  # D x K
         for h in range(H):
             if h:  # the fed-back prediction and the block's f_r in one product
-                a = torch.addmm(held, w_fb_fr, torch.cat([u, fr_t[h]]))
-            u, state = model.fast_step(fw.core, a, state)  # E x K
-            us.append(u)
-    u_all = torch.stack(us).permute(2, 0, 1).reshape(K * H, -1)  # (K H) x E
+                a = torch.addmm(held, w_fb_fr, slots[h])  # [u_{h-1}; f_r_h]
+            _, state = model.fast_step(fw.core, a, state, out=u_out[h + 1])  # E x K
+        u_blocks = x.u_blocks[1]
+    u_all = u_blocks.permute(2, 0, 1).reshape(K * H, E)  # (K H) x E
     return torch.addmm(fw.b_out, u_all, fw.w_out_t).reshape(K, H, M, 3)

@@ -81,12 +81,13 @@ def cost_terms(
         raise ValueError(
             f"cost: f_r must be K x H x 2 matching positions {tuple(p.shape[:2])}, got {tuple(f_r.shape)}"
         )
-    height = torch.clamp(p[..., 2] - p_table, min=0.0)  # K x H x M
-    cut = cfg.c_cut * height.square().mean(dim=2).sum(dim=1) + cfg.c_cut_linear * height.mean(dim=2).sum(dim=1)
-    excess = torch.clamp((p[..., 1] - p_center).abs() - cfg.d + cfg.eps, min=0.0)
-    saw = excess.square().mean(dim=2).sum(dim=1)
-    effort = f_r.square().sum(dim=(1, 2))
-    return {"cut": cut, "saw": cfg.c_saw * saw, "effort": cfg.c_v * effort}
+    # in place on the fresh intermediates: the same operations, fewer allocations
+    height = (p[..., 2] - p_table).clamp_(min=0.0)  # K x H x M
+    cut = height.square().mean(dim=2).sum(dim=1).mul_(cfg.c_cut).add_(height.mean(dim=2).sum(dim=1).mul_(cfg.c_cut_linear))
+    excess = (p[..., 1] - p_center).abs_().sub_(cfg.d).add_(cfg.eps).clamp_(min=0.0)  # K x H x M
+    saw = excess.square_().mean(dim=2).sum(dim=1).mul_(cfg.c_saw)
+    effort = f_r.square().sum(dim=(1, 2)).mul_(cfg.c_v)
+    return {"cut": cut, "saw": saw, "effort": effort}
 
 
 def cutting_cost(
