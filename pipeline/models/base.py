@@ -100,7 +100,8 @@ class BlockDynamics(nn.Module):
     def fast_step(self, weights: Any, a: torch.Tensor, state: FastState,
                   out: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, FastState]:
         """One block of ``core``, feature-major: ``a: D x K`` the first layer's output
-        (before its activation) -> ``(u: E x K`` the last layer's input, the new state).
+        (before its activation; the step may overwrite it) -> ``(u: E x K`` the last
+        layer's input, the new state).
         A state of batch 1 broadcasts against ``K``.  ``out`` (``E x K``): write ``u`` there
         (the rollout's step buffer) and return it."""
         raise NotImplementedError

@@ -85,16 +85,17 @@ class LSTMDynamics(BlockDynamics):
 
     def fast_step(self, weights: "FastCells", a: torch.Tensor, state: FastState,
                   out: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, FastState]:
-        """``tanh`` then the stacked LSTM cells, feature-major (``a: 9M x K``, state ``H x B``):
-        ``nn.LSTM``'s cell equations with the gates computed as ``W_ih x + W_hh h + b``."""
-        x = torch.tanh(a)
+        """``tanh`` then the stacked LSTM cells, feature-major (``a: 9M x K``, overwritten;
+        state ``H x B``): ``nn.LSTM``'s cell equations with the gates computed as
+        ``W_ih x + W_hh h + b``."""
+        x = a.tanh_()
         K = x.shape[1]
         gates = weights.gates(K)
         new: FastState = []
         last = len(weights.cells) - 1
         for layer, ((w_ih, w_hh, b), (h, c)) in enumerate(zip(weights.cells, state)):
             if h.shape[1] == K:  # the same sums as addmm(addmm(b, W_hh h), W_ih x), in the buffer
-                torch.addmm(b, w_hh, h, out=gates.all).addmm_(w_ih, x)
+                torch.addmm(gates.bias[layer], w_hh, h, out=gates.all).addmm_(w_ih, x)
             else:  # a batch-1 state broadcast against the K columns of x
                 torch.addmm(torch.addmm(b, w_hh, h), w_ih, x, out=gates.all)
             x, c = gates.cell(c, out if layer == last else None)
@@ -144,8 +145,10 @@ class GateBuffer:
     in place by the caller (``all``), and views of its parts made once: the cell update
     then costs no slicing."""
 
-    def __init__(self, hidden: int, batch: int, dtype: torch.dtype) -> None:
-        self.all = torch.empty(4 * hidden, batch, dtype=dtype)  # 4H x K
+    def __init__(self, hidden: int, batch: int, biases: List[torch.Tensor]) -> None:
+        self.all = torch.empty(4 * hidden, batch, dtype=biases[0].dtype)  # 4H x K
+        # each layer's bias broadcast to the K columns once (addmm then copies it, no broadcast)
+        self.bias = [b.expand(4 * hidden, batch).contiguous() for b in biases]  # 4H x K each
         self.sigmoid = self.all[: 3 * hidden]  # 3H x K: i, f, o
         self.i, self.f, self.o, self.g = self.all.tensor_split(4)  # H x K each
 
@@ -176,5 +179,5 @@ class FastCells:
         if buf is None:
             if len(self._buffers) >= 16:  # validation's last, smaller batches: keep it bounded
                 self._buffers.clear()
-            buf = self._buffers[key] = GateBuffer(self.hidden, batch, self.cells[0][0].dtype)
+            buf = self._buffers[key] = GateBuffer(self.hidden, batch, [b for _, _, b in self.cells])
         return buf

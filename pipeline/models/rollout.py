@@ -90,7 +90,8 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
         raise ValueError(f"rollout: history batch {B} must be 1 or equal the candidates K={K}")
     if L < 1 or H < 1:
         raise ValueError(f"rollout: need L >= 1 and H >= 1, got L={L}, H={H}")
-    future_f_r = future_f_r.to(history.dtype)
+    if future_f_r.dtype != history.dtype:
+        future_f_r = future_f_r.to(history.dtype)
     if not torch.is_grad_enabled() and model.fast_layers() is not None and not hasattr(model, "prior"):
         return _rollout_fast(model, history, future_f_r)
 

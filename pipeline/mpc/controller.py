@@ -111,11 +111,13 @@ class ModelScorer:
 
     def __call__(self, candidates: torch.Tensor) -> torch.Tensor:
         """``K x H x 2`` candidate forces (N) -> ``K`` costs."""
-        with torch.inference_mode():
-            dp = self.predict(self.history, self.future_forces(candidates))  # K x H x M x 3
-            dp = dp * self.dp_std + self.dp_mean  # metres
-            p = absolute_positions(dp, None)  # relative to p_last
-            return cutting_cost(p, candidates, self.p_table - self._last_z, self.p_center - self._last_y, self.cost_cfg)
+        if not torch.is_inference_mode_enabled():
+            with torch.inference_mode():
+                return self(candidates)
+        dp = self.predict(self.history, self.future_forces(candidates))  # K x H x M x 3
+        dp = dp * self.dp_std + self.dp_mean  # metres
+        p = absolute_positions(dp, None)  # relative to p_last
+        return cutting_cost(p, candidates, self.p_table - self._last_z, self.p_center - self._last_y, self.cost_cfg)
 
 
 class MpcController:
