@@ -30,7 +30,7 @@ the model predicts that lateral motion helps the cut term.
 
 from __future__ import annotations
 
-from typing import Dict, Optional
+from typing import Any, Dict, Optional, Tuple
 
 import torch
 
@@ -60,6 +60,24 @@ def absolute_positions(dp: torch.Tensor, p_last: Optional[torch.Tensor]) -> torc
     return base.unsqueeze(2) + dp
 
 
+def step_excess(p: torch.Tensor, p_table: float, p_center: float, cfg: CostConfig) -> torch.Tensor:
+    """The two position terms' arguments per step: ``[..., 0]`` the sawing excess
+    ``max(0, |p_y - p_center| - d + eps)``, ``[..., 1]`` the height above the board
+    ``max(0, p_z - p_table)``.  ``p: K x H x M x 3`` (m) -> ``K x H x M x 2`` (m)."""
+    if p.dim() != 4 or p.shape[-1] != 3:
+        raise ValueError(f"cost: positions must be K x H x M x 3, got {tuple(p.shape)}")
+    e = p[..., 1:] - p.new_tensor((p_center, p_table))  # K x H x M x 2
+    e[..., 0].abs_().sub_(cfg.d).add_(cfg.eps)
+    return e.clamp_(min=0.0)
+
+
+def _check_forces(p: torch.Tensor, f_r: torch.Tensor) -> None:
+    if f_r.dim() != 3 or f_r.shape[-1] != 2 or f_r.shape[:2] != p.shape[:2]:
+        raise ValueError(
+            f"cost: f_r must be K x H x 2 matching positions {tuple(p.shape[:2])}, got {tuple(f_r.shape)}"
+        )
+
+
 def cost_terms(
     p: torch.Tensor, f_r: torch.Tensor, p_table: float, p_center: float, cfg: CostConfig
 ) -> Dict[str, torch.Tensor]:
@@ -75,24 +93,43 @@ def cost_terms(
     Returns:
         ``{"cut": K, "saw": K, "effort": K}``.
     """
-    if p.dim() != 4 or p.shape[-1] != 3:
-        raise ValueError(f"cost: positions must be K x H x M x 3, got {tuple(p.shape)}")
-    if f_r.dim() != 3 or f_r.shape[-1] != 2 or f_r.shape[:2] != p.shape[:2]:
-        raise ValueError(
-            f"cost: f_r must be K x H x 2 matching positions {tuple(p.shape[:2])}, got {tuple(f_r.shape)}"
-        )
-    # in place on the fresh intermediates: the same operations, fewer allocations
-    height = (p[..., 2] - p_table).clamp_(min=0.0)  # K x H x M
-    cut = height.square().mean(dim=2).sum(dim=1).mul_(cfg.c_cut).add_(height.mean(dim=2).sum(dim=1).mul_(cfg.c_cut_linear))
-    excess = (p[..., 1] - p_center).abs_().sub_(cfg.d).add_(cfg.eps).clamp_(min=0.0)  # K x H x M
-    saw = excess.square_().mean(dim=2).sum(dim=1).mul_(cfg.c_saw)
-    effort = f_r.square().sum(dim=(1, 2)).mul_(cfg.c_v)
-    return {"cut": cut, "saw": saw, "effort": effort}
+    e = step_excess(p, p_table, p_center, cfg)
+    _check_forces(p, f_r)
+    M = p.shape[2]
+    saw, height = e[..., 0], e[..., 1]  # K x H x M each
+    cut = (height * cfg.c_cut + cfg.c_cut_linear).mul_(height).sum(dim=(1, 2)).div_(M)
+    return {"cut": cut, "saw": saw.square().sum(dim=(1, 2)).mul_(cfg.c_saw / M),
+            "effort": f_r.square().sum(dim=(1, 2)).mul_(cfg.c_v)}
+
+
+_WEIGHTS: Dict[Tuple[Any, ...], Tuple[torch.Tensor, torch.Tensor]] = {}
+
+
+def _position_weights(cfg: CostConfig, M: int, dtype: torch.dtype) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``a = (c_saw, c_cut) / M`` and ``b = (0, c_cut_linear) / M`` (each ``2``), made once
+    per weights, ``M``, dtype and grad mode (a tensor made under ``torch.inference_mode()``
+    cannot be saved for a backward pass)."""
+    key = (cfg.c_saw, cfg.c_cut, cfg.c_cut_linear, M, dtype, torch.is_inference_mode_enabled())
+    w = _WEIGHTS.get(key)
+    if w is None:
+        if len(_WEIGHTS) >= 64:
+            _WEIGHTS.clear()
+        w = _WEIGHTS[key] = (torch.tensor((cfg.c_saw / M, cfg.c_cut / M), dtype=dtype),
+                             torch.tensor((0.0, cfg.c_cut_linear / M), dtype=dtype))
+    return w
 
 
 def cutting_cost(
     p: torch.Tensor, f_r: torch.Tensor, p_table: float, p_center: float, cfg: CostConfig
 ) -> torch.Tensor:
-    """The Appendix cost per candidate: ``K x H x M x 3`` positions, ``K x H x 2`` forces -> ``K``."""
-    terms = cost_terms(p, f_r, p_table, p_center, cfg)
-    return terms["cut"] + terms["saw"] + terms["effort"]
+    """The Appendix cost per candidate: ``K x H x M x 3`` positions, ``K x H x 2`` forces -> ``K``.
+
+    :func:`cost_terms` summed, with the two position terms in one pass:
+    ``Σ_{h,m} e (a e + b) / M`` over the excess ``e`` of :func:`step_excess` with
+    ``a = (c_saw, c_cut)``, ``b = (0, c_cut_linear)`` (the MPC scores every candidate
+    through here: one reduction instead of four)."""
+    e = step_excess(p, p_table, p_center, cfg)
+    _check_forces(p, f_r)
+    a, b = _position_weights(cfg, p.shape[2], e.dtype)
+    position = torch.addcmul(b, e, a).mul_(e).sum(dim=(1, 2, 3))  # K
+    return position.add_(f_r.square().sum(dim=(1, 2)), alpha=cfg.c_v)
