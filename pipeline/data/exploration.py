@@ -127,7 +127,7 @@ def run_exploration_trial(
         kp_t, ka_t, block_forces = tuple(kp.tolist()), tuple(ka3.tolist()), forces.tolist()
 
         def reference(obs, n: int) -> tuple:
-            p = obs.p.tolist()  # plain floats: reference_force's numbers, bit for bit
+            p = obs.p_xyz  # plain floats: reference_force's numbers, bit for bit
             f_x = reference_force_xyz(p, (p_x0, p[1], p[2]), (0.0, 0.0, 0.0), kp_t, ka_t)[0]
             f_y, f_z = block_forces[n // M]
             return (f_x, f_y, f_z), (p_x0, np.nan, np.nan)

@@ -72,8 +72,8 @@ def run_reference_loop(
     while True:
         f_r, p_d = reference(obs, n)
         T.append(obs.t)
-        P.append(obs.p)
-        F.append(obs.f_s)
+        P.append(obs.p_xyz)  # plain floats (np.array below makes the same float64)
+        F.append(obs.f_s_xyz)
         FR.append(f_r)
         PD.append(p_d)
         n += 1
@@ -81,7 +81,7 @@ def run_reference_loop(
             on_step(obs)
         if obs.done or n >= n_max:
             break
-        obs = step(damping_command_xyz(obs.f_s.tolist(), f_r, ka3))
+        obs = step(damping_command_xyz(obs.f_s_xyz, f_r, ka3))
         ratio_sum += obs.torque_ratio - ratios[n % RATIO_WINDOW]
         ratios[n % RATIO_WINDOW] = obs.torque_ratio
         if ratio_sum > max_sum:
@@ -128,7 +128,7 @@ def run_tracking_trial(
         def reference(obs: Observation, n: int) -> tuple:
             x_d, y_d, z_d, dx_d, dy_d, dz_d = traj.at(obs.t)
             p_d = (x_d, y_d, z_d)
-            return reference_force_xyz(obs.p.tolist(), p_d, (dx_d, dy_d, dz_d), kp, ka), p_d
+            return reference_force_xyz(obs.p_xyz, p_d, (dx_d, dy_d, dz_d), kp, ka), p_d
 
         t, P, F, FR, PD, outcome, max_ratio = run_reference_loop(
             env, obs, reference, ka, int(round(env.timeout_s * params.sim.control_hz)) + 2, on_step)

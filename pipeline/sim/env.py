@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from operator import mul
-from typing import Dict, Optional
+from typing import Dict, Optional, Sequence
 
 import numpy as np
 import pybullet as pb
@@ -30,18 +30,39 @@ from pipeline.sim.world import World
 GRAVITY = 9.81
 
 
-@dataclass(slots=True)
 class Observation:
     """One control step's measurements: ``t`` (s), ``p`` (3,) knife edge (m, world),
     ``f_s`` (3,) measured force on the knife (N, world, tared), ``torque_ratio`` max
-    ``|tau| / limit`` over the arm joints, ``done`` and ``outcome`` (None while running)."""
+    ``|tau| / limit`` over the arm joints, ``done`` and ``outcome`` (None while running).
 
-    t: float
-    p: np.ndarray
-    f_s: np.ndarray
-    torque_ratio: float
-    done: bool
-    outcome: Optional[str]
+    The step computes ``p`` and ``f_s`` as plain floats: ``p_xyz`` and ``f_s_xyz`` are
+    those (what the control loops read, no numpy), ``p`` and ``f_s`` the same as numpy
+    arrays, made on first access."""
+
+    __slots__ = ("t", "p_xyz", "f_s_xyz", "torque_ratio", "done", "outcome", "_p", "_f_s")
+
+    def __init__(self, t: float, p: Sequence[float], f_s: Sequence[float], torque_ratio: float, done: bool,
+                 outcome: Optional[str]) -> None:
+        self.t, self.p_xyz, self.f_s_xyz = t, p, f_s
+        self.torque_ratio, self.done, self.outcome = torque_ratio, done, outcome
+        self._p: Optional[np.ndarray] = None
+        self._f_s: Optional[np.ndarray] = None
+
+    @property
+    def p(self) -> np.ndarray:
+        if self._p is None:
+            self._p = np.asarray(self.p_xyz, dtype=float)
+        return self._p
+
+    @property
+    def f_s(self) -> np.ndarray:
+        if self._f_s is None:
+            self._f_s = np.asarray(self.f_s_xyz, dtype=float)
+        return self._f_s
+
+    def __repr__(self) -> str:
+        return (f"Observation(t={self.t!r}, p={self.p!r}, f_s={self.f_s!r}, torque_ratio={self.torque_ratio!r}, "
+                f"done={self.done!r}, outcome={self.outcome!r})")
 
 
 @dataclass
@@ -162,7 +183,7 @@ class CuttingEnv:
     def step(self, u: np.ndarray) -> Observation:
         """One control period with the Cartesian velocity command ``u`` (3,) m/s, world frame."""
         if self._done:  # the trial has ended: nothing moves, the outcome stays
-            return Observation(self._t, np.array(self._edge[0]), np.array(self.sensor.read(self._reaction, self._edge[1])),
+            return Observation(self._t, self._edge[0], self.sensor.read(self._reaction, self._edge[1]),
                                0.0, True, self._outcome)
         robot, law, c = self.robot, self.law, self.world.client
         ux, uy, uz = float(u[0]), float(u[1]), float(u[2])
@@ -207,7 +228,7 @@ class CuttingEnv:
                     self._done, self._outcome = True, "torque_limit"
                 elif self._t >= self.timeout_s - 1e-9:
                     self._done, self._outcome = True, "timeout"
-        return Observation(self._t, np.array(p), np.array(f), ratio, self._done, self._outcome)
+        return Observation(self._t, p, f, ratio, self._done, self._outcome)
 
     def _finish(self, outcome: str) -> Observation:
         self._done, self._outcome = True, outcome

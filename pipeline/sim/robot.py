@@ -91,6 +91,7 @@ class Robot:
             # No artificial damping: the motors and the force law are the only resistances.
             pb.changeDynamics(self.body, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=client)
         self._zeros = [0.0] * 7
+        self._ones = [1.0] * 7  # pybullet's default position and velocity gains
         self._pinv: np.ndarray | None = None
         self._refresh = 0
 
@@ -167,9 +168,11 @@ class Robot:
         self._pinv, self._refresh = token
 
     def command(self, dq: Sequence[float]) -> None:
-        pb.setJointMotorControlArray(self.body, self.arm_joints, pb.VELOCITY_CONTROL,
-                                     targetVelocities=dq, forces=self.torque_limits,
-                                     physicsClientId=self.client)
+        """The joint-velocity targets ``dq`` (7) with the torque limits as the motors' maximum
+        force.  Positional arguments (pybullet's keyword parsing costs a third of the call);
+        the target positions, which velocity control does not use, are zeros."""
+        pb.setJointMotorControlArray(self.body, self.arm_joints, pb.VELOCITY_CONTROL, self._zeros, dq,
+                                     self.torque_limits, self._ones, self._ones, self.client)
 
 
 try:  # numpy's LAPACK gufunc behind np.linalg.solve (private: fall back to the public call)

@@ -30,21 +30,21 @@ def rotate(q: Sequence[float], v: Sequence[float]) -> Tuple[float, float, float]
 def gauss3(rng: random.Random, sigma: float) -> Tuple[float, float, float]:
     """Three draws ``rng.gauss(0.0, sigma)`` in one call: CPython's ``Random.gauss``
     (Box-Muller pairs, the spare kept in ``rng.gauss_next``) inlined, so the numbers and the
-    generator's state are the same bit for bit (``tests/test_sim_fast_path.py``)."""
+    generator's state are the same bit for bit (``tests/test_sim_fast_path.py``).  Three
+    draws use the spare and one new pair, or one new pair and half of the next (kept)."""
     rand = rng.random
-    out = []
     z = rng.gauss_next
-    for _ in range(3):
-        if z is None:
-            x2pi = rand() * _TWOPI
-            g2rad = _sqrt(-2.0 * _log(1.0 - rand()))
-            out.append(0.0 + _cos(x2pi) * g2rad * sigma)
-            z = _sin(x2pi) * g2rad
-        else:
-            out.append(0.0 + z * sigma)
-            z = None
-    rng.gauss_next = z
-    return out[0], out[1], out[2]
+    x2pi = rand() * _TWOPI
+    g2rad = _sqrt(-2.0 * _log(1.0 - rand()))
+    if z is None:  # new pair, its spare, a second new pair (its spare kept)
+        first = 0.0 + _cos(x2pi) * g2rad * sigma
+        second = 0.0 + (_sin(x2pi) * g2rad) * sigma
+        x2pi = rand() * _TWOPI
+        g2rad = _sqrt(-2.0 * _log(1.0 - rand()))
+        rng.gauss_next = _sin(x2pi) * g2rad
+        return first, second, 0.0 + _cos(x2pi) * g2rad * sigma
+    rng.gauss_next = None  # the spare, then a new pair used whole
+    return 0.0 + z * sigma, 0.0 + _cos(x2pi) * g2rad * sigma, 0.0 + (_sin(x2pi) * g2rad) * sigma
 
 
 class ForceSensor:
