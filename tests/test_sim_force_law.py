@@ -154,3 +154,67 @@ def test_flank_friction_grows_with_depth_and_board_stops(sim):
     board.set_state((0.04, False, 0.0, 0.0, 0.0, 0.0))
     _, fz = board(0.0, 0.019, 0.0, 0.0)
     assert fz == pytest.approx(sim.board_stiffness * 0.001, rel=0.05)
+
+
+def _law_from_pieces(law, y, z, vy, vz):
+    """The force law composed of its pieces (the form the law had before its pieces were
+    written out in ``ForceLaw.__call__``)."""
+    from pipeline.sim.force_law import flank_normal_force
+
+    st = law.state
+    a = law.alpha
+    st.vy += a * (vy - st.vy)
+    st.vz += a * (vz - st.vz)
+    fy = fz = 0.0
+    depth = law.top_z - z
+    if depth > 0.0:
+        l_mat, l_skin, _ = law.section.lookup(depth)
+        delta = depth - st.front
+        if delta > 0.0:
+            if l_mat <= 0.0:
+                st.front = depth
+            else:
+                if st.front < law.skin_t:
+                    l_skin = l_mat
+                k = indentation_stiffness(law.k_per_len * l_mat, law.k_blade)
+                xi = slice_push_ratio(st.vy, -st.vz, law.v_floor, law.xi_max)
+                limit = (fracture_resistance(l_mat, l_skin, law.g_flesh, law.g_skin) * push_reduction(xi)
+                         * rate_factor(-st.vz, law.rate_v0, law.rate_n))
+                f_el = k * delta
+                if f_el > limit:
+                    st.front = depth - limit / k
+                    f_el = limit
+                fz += f_el
+        a_cut = law.section.lookup(min(depth, st.front))[2]
+        normal = flank_normal_force(a_cut, law.p_flank)
+        ffy, ffz, st.sticking, st.anchor_y, st.anchor_z = stick_slip(
+            y, z, normal, law.mu_s, law.mu_k, law.k_stick, st.sticking, st.anchor_y, st.anchor_z)
+        fy += ffy - law.c_visc * vy
+        fz += ffz - law.c_visc * vz
+    else:
+        st.sticking = False
+    pen = law.board_z - z
+    if pen > 0.0:
+        fb = law.k_board * pen - law.c_board * vz
+        if fb > 0.0:
+            fz += fb
+    return fy, fz
+
+
+@pytest.mark.parametrize("name", ["cucumber", "pepper", "cheese"])
+def test_the_law_equals_its_pieces_bit_for_bit(sim, name):
+    params = load_params(PROJECT_ROOT, profiles=["test"])
+    cls = params.classes[name]
+    size = {k: float(np.mean(getattr(cls.size, k))) for k in ("width", "height", "length", "wall")}
+    section = CrossSection.build(cls.shape, size, cls.material.skin_thickness)
+    top, board = 0.03 + section.height, 0.03
+    fast, slow = (ForceLaw(sim, cls.material, section, top, board, wall=size["wall"]) for _ in range(2))
+    rng = np.random.default_rng(0)
+    z, y, vz = top + 0.002, 0.0, -0.01
+    for i in range(3000):  # a sawing descent through the object onto the board, with stops and reversals
+        if i % 50 == 0:
+            vz = float(rng.choice([-0.02, -0.005, 0.0, 0.003]))
+        vy = 0.05 * float(np.sin(i / 40.0))
+        y, z = y + vy * 0.0025, z + vz * 0.0025
+        assert fast(y, z, vy, vz) == _law_from_pieces(slow, y, z, vy, vz)
+        assert fast.get_state() == slow.get_state()

@@ -157,7 +157,13 @@ class ForceLaw:
         self.state = ForceLawState(*token)
 
     def __call__(self, y: float, z: float, vy: float, vz: float) -> Tuple[float, float]:
-        """Force ``(f_y, f_z)`` (N, world) on the knife edge at ``(y, z)`` moving at ``(vy, vz)``."""
+        """Force ``(f_y, f_z)`` (N, world) on the knife edge at ``(y, z)`` moving at ``(vy, vz)``.
+
+        The one-line pieces above (:func:`indentation_stiffness`, :func:`slice_push_ratio`,
+        :func:`fracture_resistance`, :func:`push_reduction`, :func:`rate_factor`,
+        :func:`flank_normal_force`) are written out here, the same expressions in the same
+        order (it runs twice per control step; ``tests/test_sim_force_law.py`` checks it
+        against their composition bit for bit)."""
         st = self.state
         a = self.alpha
         st.vy += a * (vy - st.vy)
@@ -165,29 +171,38 @@ class ForceLaw:
         fy = fz = 0.0
         depth = self.top_z - z
         if depth > 0.0:
-            l_mat, l_skin, _ = self.section.lookup(depth)
-            delta = depth - st.front
+            section = self.section
+            l_mat, l_skin, _ = section.lookup(depth)
+            front = st.front
+            delta = depth - front
             if delta > 0.0:
                 if l_mat <= 0.0:
-                    st.front = depth  # nothing under the edge (a shell's hollow, below the object)
+                    st.front = front = depth  # nothing under the edge (a shell's hollow, below the object)
                 else:
-                    if st.front < self.skin_t:
+                    if front < self.skin_t:
                         l_skin = l_mat  # the intact skin is draped over the whole engaged edge
-                    k = indentation_stiffness(self.k_per_len * l_mat, self.k_blade)
-                    xi = slice_push_ratio(st.vy, -st.vz, self.v_floor, self.xi_max)
-                    limit = (fracture_resistance(l_mat, l_skin, self.g_flesh, self.g_skin) * push_reduction(xi)
-                             * rate_factor(-st.vz, self.rate_v0, self.rate_n))
+                    k_c, k_b = self.k_per_len * l_mat, self.k_blade
+                    k = k_c * k_b / (k_c + k_b) if k_c > 0.0 else 0.0  # indentation_stiffness
+                    svz = st.vz
+                    xi = abs(st.vy) / max(-svz, self.v_floor)  # slice_push_ratio
+                    xi_max = self.xi_max
+                    if not xi < xi_max:
+                        xi = xi_max
+                    v_crack = -svz
+                    limit = ((self.g_flesh * (l_mat - l_skin) + self.g_skin * l_skin) * (1.0 / (1.0 + xi * xi))
+                             * ((1.0 + v_crack / self.rate_v0) ** self.rate_n if v_crack > 0.0 else 1.0))
                     f_el = k * delta
                     if f_el > limit:  # the front advances so the edge force stays at the threshold
-                        st.front = depth - limit / k
+                        st.front = front = depth - limit / k
                         f_el = limit
                     fz += f_el
-            a_cut = self.section.lookup(min(depth, st.front))[2]
-            normal = flank_normal_force(a_cut, self.p_flank)
+            a_cut = section.lookup(front if front < depth else depth)[2]  # min(depth, front)
+            normal = 2.0 * self.p_flank * a_cut  # flank_normal_force
             ffy, ffz, st.sticking, st.anchor_y, st.anchor_z = stick_slip(
                 y, z, normal, self.mu_s, self.mu_k, self.k_stick, st.sticking, st.anchor_y, st.anchor_z)
-            fy += ffy - self.c_visc * vy
-            fz += ffz - self.c_visc * vz
+            c = self.c_visc
+            fy += ffy - c * vy
+            fz += ffz - c * vz
         else:
             st.sticking = False
         pen = self.board_z - z
