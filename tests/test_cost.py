@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from pipeline.config import CostConfig
-from pipeline.mpc.cost import absolute_positions, cost_terms, cutting_cost
+from pipeline.mpc.cost import absolute_positions, cost_terms, cutting_cost, offsets_readout, position_offsets
 from pipeline.data.blocks import block_features
 
 
@@ -94,3 +94,14 @@ def test_bad_shapes_are_refused():
         cutting_cost(torch.zeros(2, 3, 10, 3), torch.zeros(2, 4, 2), 0.0, 0.0, cfg)
     with pytest.raises(ValueError, match="dp must be"):
         absolute_positions(torch.zeros(3, 10, 3), torch.zeros(3))
+
+
+def test_offsets_readout_is_the_denormalized_inverse_block_transform():
+    g = torch.Generator().manual_seed(0)
+    K, H, M = 4, 3, 5
+    mean, std = torch.tensor([1e-5, -2e-5, -3e-5]), torch.tensor([1e-4, 2e-4, 3e-4])
+    dp_n = torch.randn(K, H, M, 3, generator=g)
+    R, r = offsets_readout(mean, std, H, M)
+    assert R.shape == (H * M * 3, H * M * 2) and r.shape == (H * M * 2,)
+    direct = position_offsets(absolute_positions(dp_n * std + mean, None), 0.0, 0.0)  # K x H x M x 2
+    torch.testing.assert_close((dp_n.reshape(K, -1) @ R + r).reshape(K, H, M, 2), direct, rtol=1e-5, atol=1e-9)

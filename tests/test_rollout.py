@@ -181,3 +181,25 @@ def test_fast_path_follows_weight_and_history_changes(arch, pairing):
     ref2, fast2 = _autograd_and_fast(model, history, future)
     assert not torch.allclose(ref2, ref)
     torch.testing.assert_close(fast2, ref2, rtol=0, atol=2e-6)
+
+
+@pytest.mark.parametrize("arch", ["lstm", "rnn"])
+@pytest.mark.parametrize("pairing", ["paper", "next"])
+def test_readout_is_the_predictions_mapped(arch, pairing):
+    """``readout=(R, r)`` returns ``Δp̂ @ R + r``: on the fast path (folded into the last
+    layer) and on the autograd path, for held and per-step forces."""
+    torch.manual_seed(3)
+    model = build_model(arch, M, pairing=pairing)
+    history, future = _inputs(B=1, K=6, H=3, seed=4)
+    held = future[:, :, :1].expand(-1, -1, M, -1)
+    g = torch.Generator().manual_seed(5)
+    R, r = torch.randn(3 * 3 * M, 7, generator=g), torch.randn(7, generator=g)
+    for fut in (future, held):
+        with torch.no_grad():
+            ref = rollout(model, history, fut).reshape(6, -1) @ R + r
+            fast = rollout(model, history, fut, readout=(R, r))
+        slow = rollout(model, history, fut, readout=(R, r))  # autograd path
+        torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(slow.detach(), ref, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="readout"):
+        rollout(model, history, future, readout=(R[:-1], r))

@@ -55,7 +55,8 @@ _DP, _FS, _FR = FEATURES["dp"], FEATURES["f_s"], FEATURES["f_r"]
 
 
 def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tensor,
-            prior: Optional[torch.Tensor] = None) -> torch.Tensor:
+            prior: Optional[torch.Tensor] = None,
+            readout: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
     """Predict ``H`` blocks of normalized displacements recursively.
 
     Args:
@@ -71,9 +72,14 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
         prior: a structured model's ``model.prior(history, future_f_r)`` when the caller
             has it already (``K x H' x M x 3``, ``H' >= H``, e.g. computed once per window);
             None computes it.
+        readout: ``(R, r)``, ``R: (H 3M) x F``, ``r: F``: a linear read-out of the
+            predictions, returned instead of them (the MPC's cost positions,
+            :func:`pipeline.mpc.cost.offsets_readout`); the fast path folds it into the
+            model's last layer.
 
     Returns:
-        ``K x H x M x 3`` normalized predicted displacements ``Δp̂`` of the H blocks.
+        ``K x H x M x 3`` normalized predicted displacements ``Δp̂`` of the H blocks, or
+        with ``readout`` ``Δp̂.reshape(K, H 3M) @ R + r`` (``K x F``).
     """
     if history.dim() != 4 or history.shape[-1] != 9:
         raise ValueError(f"rollout: history must be B x L x M x 9, got {tuple(history.shape)}")
@@ -90,10 +96,14 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
         raise ValueError(f"rollout: history batch {B} must be 1 or equal the candidates K={K}")
     if L < 1 or H < 1:
         raise ValueError(f"rollout: need L >= 1 and H >= 1, got L={L}, H={H}")
+    if readout is not None and (readout[0].dim() != 2 or readout[0].shape[0] != H * 3 * M
+                                or readout[1].shape != readout[0].shape[1:]):
+        raise ValueError(f"rollout: readout must be ((H 3M) x F, F) with H 3M = {H * 3 * M}, "
+                         f"got {tuple(readout[0].shape)}, {tuple(readout[1].shape)}")
     if future_f_r.dtype != history.dtype:
         future_f_r = future_f_r.to(history.dtype)
     if not torch.is_grad_enabled() and model.fast_layers() is not None and not hasattr(model, "prior"):
-        return _rollout_fast(model, history, future_f_r)
+        return _rollout_fast(model, history, future_f_r, readout)
 
     if hasattr(model, "prior"):
         prior = (model.prior(history, future_f_r) if prior is None else prior[:, :H]).reshape(K, H, 1, 3 * M)
@@ -136,7 +146,10 @@ def rollout(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tenso
         if prior is not None:
             y = y + prior[:, h]
         preds.append(y)
-    return torch.cat(preds, dim=1).reshape(K, H, M, 3)
+    out = torch.cat(preds, dim=1)  # K x H x 3M
+    if readout is not None:
+        return torch.addmm(readout[1], out.reshape(K, H * 3 * M), readout[0])
+    return out.reshape(K, H, M, 3)
 
 
 def as_paper_pairing(history: torch.Tensor, future_f_r: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -171,6 +184,8 @@ class _FastWeights:
     b_out: torch.Tensor  # 3M: its bias
     core: Any  # the model's fast_weights()
     steps: Dict[Tuple[Any, ...], "_StepInputs"] = field(default_factory=dict)  # by (K, H, F, inference mode)
+    # the last readout folded into the last layer: (R, its version, inference mode, G, c)
+    readout: Optional[Tuple[torch.Tensor, Any, bool, torch.Tensor, torch.Tensor]] = None
 
 
 class _StepInputs:
@@ -274,7 +289,24 @@ def _encode_history(model: BlockDynamics, fw: "_FastWeights", history: torch.Ten
     return result
 
 
-def _rollout_fast(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tensor) -> torch.Tensor:
+def _folded_readout(fw: _FastWeights, R: torch.Tensor, H: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """A readout ``R: (H 3M) x F`` composed with the last layer: ``G: (H E) x F`` (block
+    ``h``'s rows ``W_out^T R_h``) and ``c = Σ_h b_out R_h`` (``F``), in float64 then cast;
+    kept for the next call with the same ``R``."""
+    mode = torch.is_inference_mode_enabled()
+    version = getattr(R, "_version", None) if not R.is_inference() else None
+    cached = fw.readout
+    if cached is not None and cached[0] is R and cached[1] == version and cached[2] == mode:
+        return cached[3], cached[4]
+    R_h = R.double().reshape(H, -1, R.shape[1])  # H x 3M x F
+    G = torch.matmul(fw.w_out_t.double(), R_h).reshape(-1, R.shape[1]).to(R.dtype)  # (H E) x F
+    c = torch.matmul(fw.b_out.double(), R_h).sum(dim=0).to(R.dtype)  # F
+    fw.readout = (R, version, mode, G, c)
+    return G, c
+
+
+def _rollout_fast(model: BlockDynamics, history: torch.Tensor, future_f_r: torch.Tensor,
+                  readout: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
     """:func:`rollout` without autograd, regrouped (module docstring); same arguments and result."""
     B, L, M, _ = history.shape
     K, H = future_f_r.shape[0], future_f_r.shape[1]
@@ -312,5 +344,8 @@ def _rollout_fast(model: BlockDynamics, history: torch.Tensor, future_f_r: torch
                 a = torch.addmm(held, w_fb_fr, slots[h])  # [u_{h-1}; f_r_h]
             _, state = model.fast_step(fw.core, a, state, out=u_out[h + 1])  # E x K
         u_blocks = x.u_blocks[1]
+    if readout is not None:  # the last layer and the readout in one product
+        G, c = _folded_readout(fw, readout[0], H)
+        return torch.addmm(torch.add(c, readout[1]), u_blocks.permute(2, 0, 1).reshape(K, H * E), G)  # K x F
     u_all = u_blocks.permute(2, 0, 1).reshape(K * H, E)  # (K H) x E
     return torch.addmm(fw.b_out, u_all, fw.w_out_t).reshape(K, H, M, 3)

@@ -25,13 +25,13 @@ normalized future-force tensor ``K x H x M x 3`` is preallocated and filled in p
 from __future__ import annotations
 
 import time
-from typing import Callable, List, Optional
+from typing import Callable, List, Optional, Tuple
 
 import numpy as np
 import torch
 
 from pipeline.config import Params
-from pipeline.mpc.cost import absolute_positions, cutting_cost
+from pipeline.mpc.cost import cutting_cost, offsets_cost, offsets_readout
 from pipeline.control.damping import damping_command, damping_command_xyz, reference_force, reference_force_xyz
 from pipeline.mpc.planner import Plan, Planner, make_planner, score_in_simulator
 from pipeline.data.blocks import FEATURES, block_features
@@ -76,6 +76,7 @@ class ModelScorer:
         self._fr_x_mean, self._fr_x_std = np.float32(self.fr_mean[0].item()), np.float32(self.fr_std[0].item())
         self._fr_yz_mean, self._fr_yz_std = self.fr_mean[1:].clone(), self.fr_std[1:].clone()  # 2
         self._future: Optional[torch.Tensor] = None  # K x H x M x 3, reused between decisions
+        self._readout: Optional[Tuple[int, torch.Tensor, torch.Tensor]] = None  # (H, R, r)
         self.history: Optional[torch.Tensor] = None  # 1 x L x M x 9 normalized
         self.p_last = torch.zeros(3)
         self.f_r_x = 0.0
@@ -114,10 +115,25 @@ class ModelScorer:
         if not torch.is_inference_mode_enabled():
             with torch.inference_mode():
                 return self(candidates)
-        dp = self.predict(self.history, self.future_forces(candidates))  # K x H x M x 3
-        dp = dp * self.dp_std + self.dp_mean  # metres
-        p = absolute_positions(dp, None)  # relative to p_last
-        return cutting_cost(p, candidates, self.p_table - self._last_z, self.p_center - self._last_y, self.cost_cfg)
+        K, H, _ = candidates.shape
+        R, r0 = self.readout(H)
+        # the offsets' targets: the board and the sawing centre, relative to p_last
+        r = torch.sub(r0, r0.new_tensor((self.p_center - self._last_y, self.p_table - self._last_z))).view(-1)
+        future = self.future_forces(candidates)
+        if self.model is not None:
+            q = rollout(self.model, self.history, future, readout=(R, r))  # K x (H M 2)
+        else:
+            dp = self.predict(self.history, future)  # K x H x M x 3 normalized
+            q = torch.addmm(r, dp.reshape(K, -1), R)
+        return offsets_cost(q.view(K, H, self.M, 2), candidates, self.cost_cfg)
+
+    def readout(self, H: int) -> Tuple[torch.Tensor, torch.Tensor]:
+        """:func:`pipeline.mpc.cost.offsets_readout` for ``H`` blocks with the training
+        statistics (``R: (H M 3) x (H M 2)``, ``r: (H M) x 2``), made once per ``H``."""
+        if self._readout is None or self._readout[0] != H:
+            R, r = offsets_readout(self.dp_mean, self.dp_std, H, self.M)
+            self._readout = (H, R, r.view(-1, 2))
+        return self._readout[1], self._readout[2]
 
 
 class MpcController:

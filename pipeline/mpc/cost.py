@@ -60,21 +60,29 @@ def absolute_positions(dp: torch.Tensor, p_last: Optional[torch.Tensor]) -> torc
     return base.unsqueeze(2) + dp
 
 
-def step_excess(p: torch.Tensor, p_table: float, p_center: float, cfg: CostConfig) -> torch.Tensor:
-    """The two position terms' arguments per step: ``[..., 0]`` the sawing excess
-    ``max(0, |p_y - p_center| - d + eps)``, ``[..., 1]`` the height above the board
-    ``max(0, p_z - p_table)``.  ``p: K x H x M x 3`` (m) -> ``K x H x M x 2`` (m)."""
+def position_offsets(p: torch.Tensor, p_table: float, p_center: float) -> torch.Tensor:
+    """What the position terms read of the positions ``p: K x H x M x 3`` (m): per step
+    ``[..., 0] = p_y - p_center`` and ``[..., 1] = p_z - p_table`` (``K x H x M x 2``, m)."""
     if p.dim() != 4 or p.shape[-1] != 3:
         raise ValueError(f"cost: positions must be K x H x M x 3, got {tuple(p.shape)}")
-    e = p[..., 1:] - p.new_tensor((p_center, p_table))  # K x H x M x 2
-    e[..., 0].abs_().sub_(cfg.d).add_(cfg.eps)
-    return e.clamp_(min=0.0)
+    return p[..., 1:] - p.new_tensor((p_center, p_table))
 
 
-def _check_forces(p: torch.Tensor, f_r: torch.Tensor) -> None:
-    if f_r.dim() != 3 or f_r.shape[-1] != 2 or f_r.shape[:2] != p.shape[:2]:
+def step_excess(q: torch.Tensor, cfg: CostConfig) -> torch.Tensor:
+    """The position terms' arguments from the offsets ``q: K x H x M x 2`` of
+    :func:`position_offsets`, **in place**: ``[..., 0]`` the sawing excess
+    ``max(0, |p_y - p_center| - d + eps)``, ``[..., 1]`` the height above the board
+    ``max(0, p_z - p_table)``."""
+    if q.dim() != 4 or q.shape[-1] != 2:
+        raise ValueError(f"cost: offsets must be K x H x M x 2, got {tuple(q.shape)}")
+    q[..., 0].abs_().sub_(cfg.d).add_(cfg.eps)
+    return q.clamp_(min=0.0)
+
+
+def _check_forces(q: torch.Tensor, f_r: torch.Tensor) -> None:
+    if f_r.dim() != 3 or f_r.shape[-1] != 2 or f_r.shape[:2] != q.shape[:2]:
         raise ValueError(
-            f"cost: f_r must be K x H x 2 matching positions {tuple(p.shape[:2])}, got {tuple(f_r.shape)}"
+            f"cost: f_r must be K x H x 2 matching positions {tuple(q.shape[:2])}, got {tuple(f_r.shape)}"
         )
 
 
@@ -93,8 +101,8 @@ def cost_terms(
     Returns:
         ``{"cut": K, "saw": K, "effort": K}``.
     """
-    e = step_excess(p, p_table, p_center, cfg)
-    _check_forces(p, f_r)
+    e = step_excess(position_offsets(p, p_table, p_center), cfg)
+    _check_forces(e, f_r)
     M = p.shape[2]
     saw, height = e[..., 0], e[..., 1]  # K x H x M each
     cut = (height * cfg.c_cut + cfg.c_cut_linear).mul_(height).sum(dim=(1, 2)).div_(M)
@@ -119,17 +127,36 @@ def _position_weights(cfg: CostConfig, M: int, dtype: torch.dtype) -> Tuple[torc
     return w
 
 
+def offsets_cost(q: torch.Tensor, f_r: torch.Tensor, cfg: CostConfig) -> torch.Tensor:
+    """:func:`cutting_cost` from the offsets ``q: K x H x M x 2`` of :func:`position_offsets`
+    (overwritten) and ``f_r: K x H x 2`` -> ``K``: the two position terms in one pass,
+    ``Σ_{h,m} e (a e + b) / M`` over the excess ``e`` of :func:`step_excess` with
+    ``a = (c_saw, c_cut)``, ``b = (0, c_cut_linear)`` (one reduction instead of four)."""
+    e = step_excess(q, cfg)
+    _check_forces(e, f_r)
+    a, b = _position_weights(cfg, e.shape[2], e.dtype)
+    position = torch.addcmul(b, e, a).mul_(e).sum(dim=(1, 2, 3))  # K
+    return position.add_(f_r.square().sum(dim=(1, 2)), alpha=cfg.c_v)
+
+
 def cutting_cost(
     p: torch.Tensor, f_r: torch.Tensor, p_table: float, p_center: float, cfg: CostConfig
 ) -> torch.Tensor:
-    """The Appendix cost per candidate: ``K x H x M x 3`` positions, ``K x H x 2`` forces -> ``K``.
+    """The Appendix cost per candidate: ``K x H x M x 3`` positions, ``K x H x 2`` forces -> ``K``
+    (:func:`cost_terms` summed, computed by :func:`offsets_cost`)."""
+    return offsets_cost(position_offsets(p, p_table, p_center), f_r, cfg)
 
-    :func:`cost_terms` summed, with the two position terms in one pass:
-    ``Σ_{h,m} e (a e + b) / M`` over the excess ``e`` of :func:`step_excess` with
-    ``a = (c_saw, c_cut)``, ``b = (0, c_cut_linear)`` (the MPC scores every candidate
-    through here: one reduction instead of four)."""
-    e = step_excess(p, p_table, p_center, cfg)
-    _check_forces(p, f_r)
-    a, b = _position_weights(cfg, p.shape[2], e.dtype)
-    position = torch.addcmul(b, e, a).mul_(e).sum(dim=(1, 2, 3))  # K
-    return position.add_(f_r.square().sum(dim=(1, 2)), alpha=cfg.c_v)
+
+def offsets_readout(dp_mean: torch.Tensor, dp_std: torch.Tensor, H: int, M: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The offsets of :func:`position_offsets` (targets 0, positions relative to the last
+    measured one) as a linear map of the flattened normalized displacements:
+    ``q = dp_n.reshape(K, H*M*3) @ R + r``, ``R: (H M 3) x (H M 2)``, ``r: H M 2``.
+
+    Built by running the basis vectors through the denormalization and
+    :func:`absolute_positions` (in float64), so the map is that code's; a caller subtracts
+    its targets from ``r`` (the MPC hands it to the rollout, which folds it into the model's
+    last layer: :func:`pipeline.models.rollout.rollout`'s ``readout``)."""
+    n = H * M * 3
+    x = torch.cat([torch.zeros(1, n, dtype=torch.float64), torch.eye(n, dtype=torch.float64)]).reshape(n + 1, H, M, 3)
+    p = absolute_positions(x * dp_std.double() + dp_mean.double(), None)[..., 1:].reshape(n + 1, H * M * 2)
+    return (p[1:] - p[:1]).float(), p[0].float()
