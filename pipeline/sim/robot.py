@@ -16,6 +16,7 @@ import math
 import os
 import re
 import tempfile
+from itertools import chain
 from pathlib import Path
 from typing import List, Sequence, Tuple
 
@@ -93,6 +94,8 @@ class Robot:
         self._zeros = [0.0] * 7
         self._ones = [1.0] * 7  # pybullet's default position and velocity gains
         self._pinv: np.ndarray | None = None
+        self._A = np.empty((6, 6))  # J J^T + lambda^2 I, rewritten at every refresh
+        self._A_diagonal = self._A.reshape(36)[::7]
         self._refresh = 0
 
     # ------------------------------------------------------------------ posture
@@ -151,9 +154,9 @@ class Robot:
         if self._refresh <= 0 or self._pinv is None:
             jl, ja = pb.calculateJacobian(self.body, self.knife_link, self.edge_from_com, list(q),
                                           self._zeros, self._zeros, self.client)
-            J = np.array(jl + ja)  # 6 x 7
-            A = J @ J.T
-            A.reshape(36)[::7] += DLS_DAMPING  # the diagonal (a view: A is contiguous)
+            J = np.fromiter(chain.from_iterable(jl + ja), float, 42).reshape(6, 7)  # = np.array(jl + ja)
+            A = np.matmul(J, J.T, out=self._A)  # J J^T into the kept 6 x 6 buffer
+            self._A_diagonal += DLS_DAMPING  # a view of A's diagonal
             self._pinv = _solve(A, J).T  # 7 x 6, J^T A^-1 (A symmetric)
             self._refresh = JACOBIAN_REFRESH
         self._refresh -= 1
