@@ -109,6 +109,8 @@ class LSTMDynamics(BlockDynamics):
         recurrence), so each block's step is only ``W_hh h`` and the cell.  From the zero
         state (``state=None``) the first block's ``W_hh h`` and ``f c`` vanish and are skipped."""
         B = a.shape[1] // n
+        if B == 1 and state is None and n > 1 and len(weights.cells) > 1:
+            return self._wavefront(weights, a, n)
         x = torch.tanh(a)  # D x (n B)
         gates = weights.gates(B)
         new: FastState = []
@@ -128,6 +130,41 @@ class LSTMDynamics(BlockDynamics):
             if layer < last:
                 x = torch.cat(hs, dim=1)  # H x (n B): the next layer's input
         return h, new
+
+    def _wavefront(self, weights: "FastCells", a: torch.Tensor, n: int) -> Tuple[torch.Tensor, FastState]:
+        """:meth:`fast_sequence` of one history (``a: D x n``, ``B = 1``, from the zero state)
+        as a wavefront: at step ``s`` layer ``l`` runs block ``s - l``, so the layers' cell
+        updates of a step are one set of operations on their stacked gates (``n + layers - 1``
+        sets instead of ``n layers``; the MPC encodes its history this way every decision).
+        The same function; layer ``l > 0``'s input part is one product per block.  The
+        returned state is views of the :class:`WaveBuffer`, valid until the next call."""
+        cells = weights.cells
+        nl = len(cells)
+        buf = weights.wave()
+        w_ih0, w_hh0, b0 = cells[0]
+        blocks = torch.addmm(b0, w_ih0, torch.tanh(a)).tensor_split(n, dim=1)  # layer 0's input gates, 4H x 1 each
+        G, Hs, Cs = buf.layer_gates, buf.layer_h, buf.layer_c
+        buf.c.zero_()  # the zero state: f c vanishes in every layer's first update
+        for s in range(n + nl - 1):
+            lo, hi = max(0, s - n + 1), min(s, nl - 1)  # the layers running at this step
+            for layer in range(lo, hi + 1):
+                i = s - layer  # its block
+                if layer == 0:
+                    if i:
+                        torch.addmm(blocks[i], w_hh0, Hs[0], out=G[0])
+                    else:
+                        G[0].copy_(blocks[0])
+                else:  # the layer below's output of block i, from the previous step
+                    w_ih, w_hh, b = cells[layer]
+                    torch.addmm(b, w_ih, Hs[layer - 1], out=G[layer])
+                    if i:
+                        G[layer].addmm_(w_hh, Hs[layer])
+            sig, g_i, g_f, g_o, g_g, c, h = buf.ranges[lo, hi]
+            sig.sigmoid_()
+            g_g.tanh_()
+            c.mul_(g_f).addcmul_(g_i, g_g)
+            torch.tanh(c, out=h).mul_(g_o)
+        return Hs[nl - 1], [(Hs[layer], Cs[layer]) for layer in range(nl)]
 
     def sizes(self) -> Dict[str, Any]:
         return {"hidden_size": self.hidden_size, "num_layers": self.num_layers, "pairing": self.pairing}
@@ -162,6 +199,27 @@ class GateBuffer:
         return torch.tanh(c, out=out).mul_(self.o), c
 
 
+class WaveBuffer:
+    """:meth:`LSTMDynamics._wavefront`'s stacked per-layer gates ``layers x 4H x 1`` (rows
+    (i, f, o, g)), cell states and outputs ``layers x H x 1``, with the views of every
+    contiguous range of layers made once: ``ranges[lo, hi]`` = (the sigmoid rows, i, f, o,
+    g, c, h) of layers ``lo..hi``."""
+
+    def __init__(self, hidden: int, layers: int, dtype: torch.dtype) -> None:
+        self.gates = torch.empty(layers, 4 * hidden, 1, dtype=dtype)
+        self.c = torch.empty(layers, hidden, 1, dtype=dtype)
+        self.h = torch.empty(layers, hidden, 1, dtype=dtype)
+        self.layer_gates = list(self.gates.unbind(0))  # 4H x 1 each
+        self.layer_c, self.layer_h = list(self.c.unbind(0)), list(self.h.unbind(0))  # H x 1 each
+        n = hidden
+        self.ranges: Dict[Tuple[int, int], Tuple[torch.Tensor, ...]] = {}
+        for lo in range(layers):
+            for hi in range(lo, layers):
+                g = self.gates[lo : hi + 1]
+                self.ranges[lo, hi] = (g[:, : 3 * n], g[:, :n], g[:, n : 2 * n], g[:, 2 * n : 3 * n], g[:, 3 * n :],
+                                       self.c[lo : hi + 1], self.h[lo : hi + 1])
+
+
 class FastCells:
     """:meth:`LSTMDynamics.fast_weights`: the reordered cell weights ``cells`` (per layer
     ``(W_ih, W_hh, b)``) and one :class:`GateBuffer` per batch width (and grad mode: a
@@ -172,6 +230,15 @@ class FastCells:
         self.cells = cells
         self.hidden = hidden
         self._buffers: Dict[Tuple[int, bool], GateBuffer] = {}
+        self._waves: Dict[bool, WaveBuffer] = {}
+
+    def wave(self) -> WaveBuffer:
+        """The :class:`WaveBuffer` of the current grad mode."""
+        key = torch.is_inference_mode_enabled()
+        buf = self._waves.get(key)
+        if buf is None:
+            buf = self._waves[key] = WaveBuffer(self.hidden, len(self.cells), self.cells[0][0].dtype)
+        return buf
 
     def gates(self, batch: int) -> GateBuffer:
         key = (batch, torch.is_inference_mode_enabled())
