@@ -1,9 +1,9 @@
 """Simulator speed: real-time factor of a full tracking trial vs bare pybullet stepping.
 
 Runs one whole tracking trial of a mid class (default cucumber, mid-range size, class
-gains, sawing) on one core and measures its wall time (reset excluded, the env reused as
-``collect`` does), then steps the same scene with ``stepSimulation`` only for the same
-number of physics steps.  ``realtime_factor`` = simulated time / wall time;
+gains, sawing) on one core and measures its wall time (the env reused as ``collect`` does;
+the trial's ``reset``, placing the object and the arm by IK, is in it: about 1 %), then
+steps the same scene with ``stepSimulation`` only for the same number of physics steps.  ``realtime_factor`` = simulated time / wall time;
 ``ratio_to_bare_pybullet`` = trial wall time / bare stepping wall time.  ``--cpu-time``
 times both with the thread's CPU clock (on a shared, loaded machine the wall clock also
 counts the time other processes hold the core).  The trial and the bare stepping are timed

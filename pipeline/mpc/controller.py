@@ -18,8 +18,13 @@ repeating the first block, the knife at rest before the trial (``Δp = 0``, ``f_
 first reading, ``f_r = 0``); the decision at ``t = 0`` sees only that block.
 
 The decision path is lean: ``torch.inference_mode()``, the history is one ``1 x L x M x 9``
-tensor encoded once by the rollout and broadcast to the ``K`` candidates, and the
-normalized future-force tensor ``K x H x M x 3`` is preallocated and filled in place.
+tensor encoded once by the rollout and broadcast to the ``K`` candidates, the
+normalized future-force tensor ``K x H x M x 3`` is preallocated and filled in place, and
+the cost's positions come out of the rollout directly: the denormalization and the inverse
+block transform are one linear readout (:func:`pipeline.mpc.cost.offsets_readout`) that the
+rollout folds into the model's last layer, so the positions relative to the targets,
+``K x H x M x 2``, are one product (:func:`pipeline.mpc.cost.offsets_cost` scores them:
+the same cost as :func:`pipeline.mpc.cost.cutting_cost`).
 """
 
 from __future__ import annotations
