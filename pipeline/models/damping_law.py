@@ -24,7 +24,8 @@ damping-law MPC.
 
 from __future__ import annotations
 
-from typing import Optional, Sequence, Union
+import functools
+from typing import Optional, Sequence, Tuple, Union
 
 import torch
 
@@ -107,13 +108,22 @@ def lagged_steps(commanded: torch.Tensor, step_prev: torch.Tensor, lag: float) -
     Closed form ``s_n = c^{n+1} s_{-1} + (1 - c) sum_{j<=n} c^{n-j} d_j``: one ``HM x HM``
     matrix product instead of a loop over the ``H M`` steps."""
     K, H, M, _ = commanded.shape
-    n = torch.arange(H * M, dtype=torch.float64)
-    c = torch.tensor(float(lag), dtype=torch.float64)
-    power = n.unsqueeze(1) - n.unsqueeze(0)  # HM x HM: n - j
-    decay = torch.where(power >= 0, c ** power.clamp_min(0), torch.zeros((), dtype=torch.float64))
-    forced = torch.einsum("nj,kjd->knd", (1.0 - c) * decay, commanded.reshape(K, H * M, 3))
-    free = (c ** (n + 1)).view(1, -1, 1) * step_prev.reshape(-1, 1, 3)
+    forced_gain, free_gain = _lag_filter(H * M, float(lag))
+    forced = torch.einsum("nj,kjd->knd", forced_gain, commanded.reshape(K, H * M, 3))
+    free = free_gain.view(1, -1, 1) * step_prev.reshape(-1, 1, 3)
     return (forced + free).reshape(K, H, M, 3)
+
+
+@functools.lru_cache(maxsize=16)
+def _lag_filter(steps: int, lag: float) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``(1 - c) c^{n-j}`` (``steps x steps``, lower triangular) and ``c^{n+1}`` (``steps``):
+    the same for every call of a run (the MPC calls :func:`lagged_steps` at every decision),
+    so built once; callers only read them."""
+    n = torch.arange(steps, dtype=torch.float64)
+    c = torch.tensor(lag, dtype=torch.float64)
+    power = n.unsqueeze(1) - n.unsqueeze(0)  # n - j
+    decay = torch.where(power >= 0, c ** power.clamp_min(0), torch.zeros((), dtype=torch.float64))
+    return (1.0 - c) * decay, c ** (n + 1)
 
 
 class DampingLawPredictor:
