@@ -106,7 +106,7 @@ class SeedEnsemble(nn.Module):
         with torch.no_grad():
             losses = self._fused(history, f_r, dp.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1), prior, ctx)
             grads = Rollout.backward(ctx, torch.ones_like(losses))[5:]
-            for w, g in zip(self.weights, grads):
+            for w, g in zip(self.stacked_weights(), grads):
                 if w.requires_grad:  # a frozen group (the RNN's stages) gets none, as with autograd
                     w.grad = g if w.grad is None else w.grad.add_(g)
         return losses
@@ -154,8 +154,13 @@ class SeedEnsemble(nn.Module):
                                              future_f_r.reshape(E * B, *future_f_r.shape[2:]))
             prior = prior.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1)  # E x H x 3M x B
         if ctx is not None:
-            return Rollout.forward(ctx, self.layout, history, future_f_r, prior, target, *self.weights)
-        return Rollout.apply(self.layout, history, future_f_r, prior, target, *self.weights)
+            return Rollout.forward(ctx, self.layout, history, future_f_r, prior, target, *self.stacked_weights())
+        return Rollout.apply(self.layout, history, future_f_r, prior, target, *self.stacked_weights())
+
+    def stacked_weights(self) -> tuple:
+        """The stacked parameters in :class:`Rollout`'s order (``self.weights`` without
+        ``ParameterList``'s per-item indexing, which costs more than a step's Adam call)."""
+        return tuple(self.weights._parameters.values())
 
     def members(self) -> List[BlockDynamics]:
         """The ``E`` models with the current weights (the fused case copies them out of the

@@ -41,6 +41,7 @@ import torch
 from torch import nn
 
 from pipeline.data.blocks import FEATURES
+from pipeline.models import fused_cpp
 
 _FS = FEATURES["f_s"]
 
@@ -60,6 +61,12 @@ class Layout:
 def _gate_order(n: int) -> torch.Tensor:
     """Rows of ``nn.LSTM``'s (i, f, g, o) gates reordered to (i, f, o, g)."""
     return torch.cat([torch.arange(0, 2 * n), torch.arange(3 * n, 4 * n), torch.arange(2 * n, 3 * n)])
+
+
+@functools.lru_cache(maxsize=None)
+def _identity_order(n: int) -> torch.Tensor:
+    """An RNN's rows as they are (its cell has no gates to reorder)."""
+    return torch.arange(n)
 
 
 @functools.lru_cache(maxsize=None)
@@ -93,12 +100,21 @@ class Rollout(torch.autograd.Function):
         H = future_f_r.shape[2]
         T = L + H - 1
         ne, nd, layers, lstm = layout.encoder, layout.decoder, layout.layers, layout.cell == "lstm"
+        ext = fused_cpp.extension()
+        ctx.cpp = None
+        if ext is not None:  # the same operations in C++ (fused_cpp): the same numbers
+            n = weights[2 * ne + 1].shape[-1]
+            out, ctx.cpp = ext.forward(ne, layout.cell, layers, nd, history, future_f_r, prior, target,
+                                       list(weights), _gate_order(n) if lstm else _identity_order(n),
+                                       _dp_cols(M), _FS.start, _FS.stop)
+            ctx.save_for_backward(*weights)
+            return out
         enc = [(weights[2 * i], weights[2 * i + 1].unsqueeze(2)) for i in range(ne)]
         cells = [weights[2 * ne + 4 * k: 2 * ne + 4 * k + 4] for k in range(layers)]
         dec = [(weights[2 * ne + 4 * layers + 2 * i], weights[2 * ne + 4 * layers + 2 * i + 1].unsqueeze(2))
                for i in range(nd)]
         n = cells[0][1].shape[-1]
-        order = _gate_order(n) if lstm else torch.arange(n)
+        order = _gate_order(n) if lstm else _identity_order(n)
         w_ih = [c[0][:, order] for c in cells]
         w_hh = [c[1][:, order] for c in cells]
         bias = [(c[2] + c[3])[:, order].unsqueeze(2) for c in cells]
@@ -183,6 +199,10 @@ class Rollout(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_preds: torch.Tensor):
+        if getattr(ctx, "cpp", None) is not None:
+            grads = fused_cpp.extension().backward(ctx.cpp, grad_preds, list(ctx.saved_tensors))
+            ctx.cpp = None
+            return (None, None, None, None, None, *grads)
         E, B, L, M, H, n, layout = ctx.dims
         ne, nd, layers, lstm = layout.encoder, layout.decoder, layout.layers, layout.cell == "lstm"
         weights = ctx.saved_tensors
