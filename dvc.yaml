@@ -179,10 +179,12 @@ stages:
       - pipeline/evaluation/ranking.py
       - pipeline/models/__init__.py
       - pipeline/models/base.py
+      - pipeline/models/csrc
       - pipeline/models/damping_law.py
       - pipeline/models/io.py
       - pipeline/models/lstm.py
       - pipeline/models/lstm_dl.py
+      - pipeline/models/native.py
       - pipeline/models/registry.py
       - pipeline/models/rnn.py
       - pipeline/models/rollout.py
@@ -229,10 +231,12 @@ stages:
         - pipeline/evaluation/ranking.py
         - pipeline/models/__init__.py
         - pipeline/models/base.py
+        - pipeline/models/csrc
         - pipeline/models/damping_law.py
         - pipeline/models/io.py
         - pipeline/models/lstm.py
         - pipeline/models/lstm_dl.py
+        - pipeline/models/native.py
         - pipeline/models/registry.py
         - pipeline/models/rnn.py
         - pipeline/models/rollout.py
@@ -284,10 +288,12 @@ stages:
       - pipeline/evaluation/ranking.py
       - pipeline/models/__init__.py
       - pipeline/models/base.py
+      - pipeline/models/csrc
       - pipeline/models/damping_law.py
       - pipeline/models/io.py
       - pipeline/models/lstm.py
       - pipeline/models/lstm_dl.py
+      - pipeline/models/native.py
       - pipeline/models/registry.py
       - pipeline/models/rnn.py
       - pipeline/models/rollout.py
@@ -336,10 +342,12 @@ stages:
       - pipeline/evaluation/ranking.py
       - pipeline/models/__init__.py
       - pipeline/models/base.py
+      - pipeline/models/csrc
       - pipeline/models/damping_law.py
       - pipeline/models/io.py
       - pipeline/models/lstm.py
       - pipeline/models/lstm_dl.py
+      - pipeline/models/native.py
       - pipeline/models/registry.py
       - pipeline/models/rnn.py
       - pipeline/models/rollout.py
@@ -388,10 +396,12 @@ stages:
       - pipeline/evaluation/ranking.py
       - pipeline/models/__init__.py
       - pipeline/models/base.py
+      - pipeline/models/csrc
       - pipeline/models/damping_law.py
       - pipeline/models/io.py
       - pipeline/models/lstm.py
       - pipeline/models/lstm_dl.py
+      - pipeline/models/native.py
       - pipeline/models/registry.py
       - pipeline/models/rnn.py
       - pipeline/models/rollout.py
@@ -440,10 +450,12 @@ stages:
       - pipeline/evaluation/ranking.py
       - pipeline/models/__init__.py
       - pipeline/models/base.py
+      - pipeline/models/csrc
       - pipeline/models/damping_law.py
       - pipeline/models/io.py
       - pipeline/models/lstm.py
       - pipeline/models/lstm_dl.py
+      - pipeline/models/native.py
       - pipeline/models/registry.py
       - pipeline/models/rnn.py
       - pipeline/models/rollout.py
@@ -496,10 +508,12 @@ stages:
         - pipeline/evaluation/sawing.py
         - pipeline/models/__init__.py
         - pipeline/models/base.py
+        - pipeline/models/csrc
         - pipeline/models/damping_law.py
         - pipeline/models/io.py
         - pipeline/models/lstm.py
         - pipeline/models/lstm_dl.py
+        - pipeline/models/native.py
         - pipeline/models/registry.py
         - pipeline/models/rnn.py
         - pipeline/models/rollout.py
@@ -550,10 +564,12 @@ stages:
       - pipeline/evaluation/sawing.py
       - pipeline/models/__init__.py
       - pipeline/models/base.py
+      - pipeline/models/csrc
       - pipeline/models/damping_law.py
       - pipeline/models/io.py
       - pipeline/models/lstm.py
       - pipeline/models/lstm_dl.py
+      - pipeline/models/native.py
       - pipeline/models/registry.py
       - pipeline/models/rnn.py
       - pipeline/models/rollout.py
@@ -600,10 +616,12 @@ stages:
       - pipeline/evaluation/sawing.py
       - pipeline/models/__init__.py
       - pipeline/models/base.py
+      - pipeline/models/csrc
       - pipeline/models/damping_law.py
       - pipeline/models/io.py
       - pipeline/models/lstm.py
       - pipeline/models/lstm_dl.py
+      - pipeline/models/native.py
       - pipeline/models/registry.py
       - pipeline/models/rnn.py
       - pipeline/models/rollout.py
@@ -656,10 +674,12 @@ stages:
       - pipeline/evaluation/sawing.py
       - pipeline/models/__init__.py
       - pipeline/models/base.py
+      - pipeline/models/csrc
       - pipeline/models/damping_law.py
       - pipeline/models/io.py
       - pipeline/models/lstm.py
       - pipeline/models/lstm_dl.py
+      - pipeline/models/native.py
       - pipeline/models/registry.py
       - pipeline/models/rnn.py
       - pipeline/models/rollout.py
@@ -707,10 +727,12 @@ stages:
       - pipeline/evaluation/sawing.py
       - pipeline/models/__init__.py
       - pipeline/models/base.py
+      - pipeline/models/csrc
       - pipeline/models/damping_law.py
       - pipeline/models/io.py
       - pipeline/models/lstm.py
       - pipeline/models/lstm_dl.py
+      - pipeline/models/native.py
       - pipeline/models/registry.py
       - pipeline/models/rnn.py
       - pipeline/models/rollout.py

@@ -110,16 +110,31 @@ def _module_file(root: Path, name: str) -> Path | None:
     return None
 
 
+def _declared_code_deps(tree: ast.AST, path: Path) -> Iterator[Path]:
+    """The paths of a module's top-level ``CODE_DEPS = ("dir", ...)`` (relative to its own
+    directory): code it runs without importing it (the C++ sources ``native`` compiles)."""
+    for node in getattr(tree, "body", []):
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "CODE_DEPS" for t in node.targets):
+            for elt in getattr(node.value, "elts", []):
+                if isinstance(elt, ast.Constant) and isinstance(elt.value, str):
+                    yield path.parent / elt.value
+
+
 def code_files(root: Path, script: str) -> Set[str]:
     """``script`` and the files of every ``pipeline`` module it imports, transitively
-    (importing ``a.b.c`` also runs ``a/__init__.py`` and ``a/b/__init__.py``)."""
+    (importing ``a.b.c`` also runs ``a/__init__.py`` and ``a/b/__init__.py``), with the
+    paths each declares in ``CODE_DEPS``."""
     todo, seen = [root / script], set()
     while todo:
         path = todo.pop()
         if path in seen:
             continue
         seen.add(path)
-        for name in _imported_modules(ast.parse(path.read_text(), str(path))):
+        if path.is_dir():
+            continue
+        tree = ast.parse(path.read_text(), str(path))
+        todo.extend(p for p in _declared_code_deps(tree, path) if p.exists() and p not in seen)
+        for name in _imported_modules(tree):
             if name.split(".")[0] != "pipeline":
                 continue
             parts = name.split(".")

@@ -49,6 +49,22 @@ def test_stage_code_deps_follow_the_imports(tmp_path):
                                                   "pipeline/sub"]
 
 
+def test_declared_code_deps_are_stage_deps(tmp_path):
+    """Code a module runs without importing it (the C++ sources pipeline/models/native.py
+    compiles) is a dep of every stage that imports the module, through its CODE_DEPS."""
+    assert "pipeline/models/csrc" in code_files(PROJECT_ROOT, "stages/mpc.py")
+    pkg = tmp_path / "pipeline"
+    (pkg / "csrc").mkdir(parents=True)
+    (tmp_path / "stages").mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "csrc" / "k.cpp").write_text("int k;\n")
+    (pkg / "n.py").write_text('CODE_DEPS = ("csrc",)\n')
+    (pkg / "m.py").write_text("Z = 3\n")
+    (tmp_path / "stages" / "s.py").write_text("import pipeline.n\n")
+    assert code_deps(tmp_path, "stages/s.py") == ["stages/s.py", "pipeline/__init__.py", "pipeline/csrc",
+                                                  "pipeline/n.py"]
+
+
 @pytest.mark.parametrize("source", ["trials", "recordings"])
 def test_preprocess_depends_on_the_source_of_params(tmp_path, monkeypatch, source):
     from dvc.repo import Repo

@@ -106,6 +106,18 @@ class BlockDynamics(nn.Module):
         (the rollout's step buffer) and return it."""
         raise NotImplementedError
 
+    def fast_steps(self, weights: Any, held: torch.Tensor, w_fb: torch.Tensor, slots: Sequence[torch.Tensor],
+                   outs: Sequence[torch.Tensor], state: FastState, start: int, stop: int, in_off: int,
+                   out_off: int, first: Optional[torch.Tensor] = None) -> FastState:
+        """The rollout's recursive steps ``j = start .. stop-1``: ``a_j = held + w_fb
+        slots[j + in_off]`` (``D x K``; ``first``: ``a_start`` given), then :meth:`fast_step`
+        with its output written into ``outs[j + out_off]`` (``E x K``) -> the last state.
+        A subclass may run the loop elsewhere (the LSTM's C++ build)."""
+        for j in range(start, stop):
+            a = first if j == start and first is not None else torch.addmm(held, w_fb, slots[j + in_off])
+            _, state = self.fast_step(weights, a, state, out=outs[j + out_off])
+        return state
+
     def fast_sequence(self, weights: Any, a: torch.Tensor, n: int,
                       state: Optional[FastState] = None) -> Tuple[torch.Tensor, FastState]:
         """:meth:`fast_step` over ``n`` blocks in order: ``a: D x (n B)`` block-major (block

@@ -41,7 +41,7 @@ import torch
 from torch import nn
 
 from pipeline.data.blocks import FEATURES
-from pipeline.models import fused_cpp
+from pipeline.models import native
 
 _FS = FEATURES["f_s"]
 
@@ -100,9 +100,9 @@ class Rollout(torch.autograd.Function):
         H = future_f_r.shape[2]
         T = L + H - 1
         ne, nd, layers, lstm = layout.encoder, layout.decoder, layout.layers, layout.cell == "lstm"
-        ext = fused_cpp.extension()
+        ext = native.extension()
         ctx.cpp = None
-        if ext is not None:  # the same operations in C++ (fused_cpp): the same numbers
+        if ext is not None:  # the same operations in C++ (pipeline.models.native): the same numbers
             n = weights[2 * ne + 1].shape[-1]
             out, ctx.cpp = ext.forward(ne, layout.cell, layers, nd, history, future_f_r, prior, target,
                                        list(weights), _gate_order(n) if lstm else _identity_order(n),
@@ -200,7 +200,7 @@ class Rollout(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_preds: torch.Tensor):
         if getattr(ctx, "cpp", None) is not None:
-            grads = fused_cpp.extension().backward(ctx.cpp, grad_preds, list(ctx.saved_tensors))
+            grads = native.extension().backward(ctx.cpp, grad_preds, list(ctx.saved_tensors))
             ctx.cpp = None
             return (None, None, None, None, None, *grads)
         E, B, L, M, H, n, layout = ctx.dims

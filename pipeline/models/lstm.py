@@ -3,11 +3,12 @@ hidden size 9, a linear layer to 3M (the next block's M x 3 displacements)."""
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import torch
 from torch import nn
 
+from pipeline.models import native
 from pipeline.models.base import BlockDynamics, FastState, State
 
 
@@ -102,6 +103,21 @@ class LSTMDynamics(BlockDynamics):
             new.append((x, c))
         return x, new
 
+    def fast_steps(self, weights: "FastCells", held: torch.Tensor, w_fb: torch.Tensor, slots: Sequence[torch.Tensor],
+                   outs: Sequence[torch.Tensor], state: FastState, start: int, stop: int, in_off: int,
+                   out_off: int, first: Optional[torch.Tensor] = None) -> FastState:
+        """:meth:`BlockDynamics.fast_steps`, in C++ when it is built (:mod:`pipeline.models.native`:
+        the same operations, the same numbers)."""
+        ext = native.extension()
+        if ext is None or stop <= start:
+            return super().fast_steps(weights, held, w_fb, slots, outs, state, start, stop, in_off, out_off, first)
+        gates = weights.gates(slots[0].shape[1])  # K columns
+        w_ih, w_hh, b = (list(t) for t in zip(*weights.cells))
+        hs, cs = ext.lstm_fast_steps(first, held, w_fb, list(slots), list(outs), [h for h, _ in state],
+                                     [c for _, c in state], start, stop, in_off, out_off, w_ih, w_hh, b,
+                                     gates.all, gates.bias, weights.hidden)
+        return list(zip(hs, cs))
+
     def fast_sequence(self, weights: "FastCells", a: torch.Tensor, n: int,
                       state: Optional[FastState] = None) -> Tuple[torch.Tensor, FastState]:
         """:meth:`fast_step` over ``n`` blocks, layer by layer: a layer's input part of the
@@ -141,6 +157,10 @@ class LSTMDynamics(BlockDynamics):
         cells = weights.cells
         nl = len(cells)
         buf = weights.wave()
+        ext = native.extension()
+        if ext is not None:  # the same operations in C++ (pipeline.models.native)
+            ext.lstm_wavefront(a, n, *(list(t) for t in zip(*cells)), buf.gates, buf.c, buf.h, weights.hidden)
+            return buf.layer_h[nl - 1], [(buf.layer_h[layer], buf.layer_c[layer]) for layer in range(nl)]
         w_ih0, w_hh0, b0 = cells[0]
         blocks = torch.addmm(b0, w_ih0, torch.tanh(a)).tensor_split(n, dim=1)  # layer 0's input gates, 4H x 1 each
         G, Hs, Cs = buf.layer_gates, buf.layer_h, buf.layer_c

@@ -331,18 +331,15 @@ def _rollout_fast(model: BlockDynamics, history: torch.Tensor, future_f_r: torch
     if paper:
         # the history's last step predicted block 0; predicted block h >= 1 gets f_r of block h-1
         u_out[0].copy_(u_hist)  # E x K (E x 1 broadcast)
-        for h in range(1, H):
-            a = torch.addmm(held, w_fb_fr, slots[h - 1])  # [u_{h-1}; f_r_{h-1}]
-            _, state = model.fast_step(fw.core, a, state, out=u_out[h])
+        # block h's input [u_{h-1}; f_r_{h-1}] is slot h-1, its output u_h
+        model.fast_steps(fw.core, held, w_fb_fr, slots, u_out, state, 1, H, -1, 0)
         u_blocks = x.u_blocks[0]
     else:
         # block 0 is fed the measured Δp: W_dp Δp = W_dp (Δp - b_out) + W_dp b_out (in held)
         dp_t = last[..., _DP].reshape(B, 3 * M).t()  # 3M x B
         a = torch.addmm(held + fw.w_dp @ (dp_t - fw.b_out.unsqueeze(1)), w_fr, x.f_r[0])  # D x K
-        for h in range(H):
-            if h:  # the fed-back prediction and the block's f_r in one product
-                a = torch.addmm(held, w_fb_fr, slots[h])  # [u_{h-1}; f_r_h]
-            _, state = model.fast_step(fw.core, a, state, out=u_out[h + 1])  # E x K
+        # then the fed-back prediction and the block's f_r in one product: [u_{h-1}; f_r_h] is slot h
+        model.fast_steps(fw.core, held, w_fb_fr, slots, u_out, state, 0, H, 0, 1, first=a)
         u_blocks = x.u_blocks[1]
     if readout is not None:  # the last layer and the readout in one product
         G, c = _folded_readout(fw, readout[0], H)

@@ -1,18 +1,13 @@
-// The loops of pipeline/models/fused.py's Rollout (forward and hand-written backward) in C++.
+// The loops of pipeline/models/fused.py's Rollout (forward and hand-written backward) in C++:
+// the training step (pipeline/models/native.py).
 //
 // Why: at the paper's sizes a training step is bound by the number of tensor operations,
 // and each one called from Python costs its interpreter and binding overhead on top of
 // ATen's.  These functions make the same ATen calls, in the same order and with the same
 // arguments, as Rollout.forward / Rollout.backward: the results are the same bits
-// (tests/test_fused_cpp.py).  Any change here must be mirrored in fused.py, which stays the
+// (tests/test_native.py).  Any change here must be mirrored in fused.py, which stays the
 // reference (and the path used where no C++ compiler is available).
-#include <torch/extension.h>
-
-#include <memory>
-#include <vector>
-
-using at::Tensor;
-using TensorList = std::vector<Tensor>;
+#include "loops.h"
 
 namespace {
 
@@ -23,19 +18,6 @@ Tensor one_minus_sq(const Tensor& x) {  // 1 - x²: tanh's derivative from its o
 Tensor tr(const Tensor& w) { return w.transpose(1, 2); }
 
 }  // namespace
-
-// What the forward keeps for the backward (Rollout's ctx.lists, ctx.dims, ctx.diff).
-struct Saved {
-  int64_t E = 0, B = 0, L = 0, M = 0, H = 0, n = 0;
-  int64_t ne = 0, layers = 0, nd = 0;
-  bool lstm = true;
-  TensorList enc_hist;  // the input, then each encoder layer's output (history steps)
-  Tensor x_fed;         // the fed-back blocks' first-layer input without their Δp̂
-  std::vector<TensorList> enc_fed, cell_in, h_prev, c_prev, acts, tanh_c, dec_io;
-  TensorList preds;
-  Tensor diff;  // prediction - target (loss mode)
-  Tensor dp_cols;
-};
 
 // Rollout.forward: returns (predictions E x H x 3M x B, or each member's MSE with a target; Saved).
 std::tuple<Tensor, std::shared_ptr<Saved>> forward(
@@ -296,10 +278,4 @@ TensorList backward(const std::shared_ptr<Saved>& sp, Tensor grad_preds, const T
   }
   sp->enc_hist.clear();  // the graph is used once
   return grads;
-}
-
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  pybind11::class_<Saved, std::shared_ptr<Saved>>(m, "Saved");
-  m.def("forward", &forward, "Rollout.forward's arithmetic");
-  m.def("backward", &backward, "Rollout.backward's arithmetic");
 }

@@ -1,0 +1,10 @@
+// The Python module of the rollout loops (pipeline/models/native.py).
+#include "loops.h"
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  pybind11::class_<Saved, std::shared_ptr<Saved>>(m, "Saved");
+  m.def("forward", &forward, "pipeline.models.fused.Rollout.forward's arithmetic");
+  m.def("backward", &backward, "pipeline.models.fused.Rollout.backward's arithmetic");
+  m.def("lstm_wavefront", &lstm_wavefront, "pipeline.models.lstm.LSTMDynamics._wavefront");
+  m.def("lstm_fast_steps", &lstm_fast_steps, "pipeline.models.lstm.LSTMDynamics.fast_steps");
+}

@@ -1,0 +1,76 @@
+// The LSTM's inference fast path in C++ (pipeline/models/lstm.py: LSTMDynamics._wavefront
+// and LSTMDynamics.fast_steps): the MPC encodes its history and rolls its candidates out
+// with these at every decision.  The same ATen calls in the same order as the Python
+// methods, on the same buffers: the same bits (tests/test_native.py).  Any change here
+// must be mirrored in lstm.py, which stays the reference and the fallback.
+#include "loops.h"
+
+// _wavefront: one history (a: D x n_blocks, batch 1) from the zero state; at step s layer l
+// runs block s - l, so a step's cell updates are one set of operations on the stacked
+// gates (layers x 4n x 1), cell states and outputs (layers x n x 1), written in place.
+void lstm_wavefront(const Tensor& a, int64_t n_blocks, const TensorList& w_ih, const TensorList& w_hh,
+                    const TensorList& b, const Tensor& gates, const Tensor& c, const Tensor& h, int64_t n) {
+  const int64_t nl = static_cast<int64_t>(w_ih.size());
+  // layer 0's input gates of every block, 4n x 1 each
+  TensorList blocks = at::addmm(b[0], w_ih[0], at::tanh(a)).tensor_split(n_blocks, 1);
+  TensorList G = gates.unbind(0), Hs = h.unbind(0);
+  c.zero_();  // the zero state: f c vanishes in every layer's first update
+  for (int64_t s = 0; s < n_blocks + nl - 1; ++s) {
+    const int64_t lo = std::max<int64_t>(0, s - n_blocks + 1), hi = std::min<int64_t>(s, nl - 1);
+    for (int64_t layer = lo; layer <= hi; ++layer) {
+      const int64_t i = s - layer;  // its block
+      if (layer == 0) {
+        if (i) at::addmm_out(G[0], blocks[i], w_hh[0], Hs[0]);
+        else G[0].copy_(blocks[0]);
+      } else {  // the layer below's output of block i, from the previous step
+        at::addmm_out(G[layer], b[layer], w_ih[layer], Hs[layer - 1]);
+        if (i) G[layer].addmm_(w_hh[layer], Hs[layer]);
+      }
+    }
+    Tensor g = gates.slice(0, lo, hi + 1), cc = c.slice(0, lo, hi + 1), hh = h.slice(0, lo, hi + 1);
+    g.slice(1, 0, 3 * n).sigmoid_();
+    Tensor g_g = g.slice(1, 3 * n).tanh_();
+    cc.mul_(g.slice(1, n, 2 * n)).addcmul_(g.slice(1, 0, n), g_g);
+    at::tanh_out(hh, cc).mul_(g.slice(1, 2 * n, 3 * n));
+  }
+}
+
+// fast_steps: the rollout's recursive steps j = start .. stop-1, each
+// a_j = held + w_fb slots[j + in_off] (``first``: a_start given), then fast_step with its
+// output written into outs[j + out_off]; the gates in gates_all (4n x K, rows i, f, o, g).
+std::tuple<TensorList, TensorList> lstm_fast_steps(
+    const std::optional<Tensor>& first, const Tensor& held, const Tensor& w_fb, const TensorList& slots,
+    const TensorList& outs, TensorList hs, TensorList cs, int64_t start, int64_t stop, int64_t in_off,
+    int64_t out_off, const TensorList& w_ih, const TensorList& w_hh, const TensorList& b,
+    const Tensor& gates_all, const TensorList& gates_bias, int64_t n) {
+  const int64_t layers = static_cast<int64_t>(w_ih.size());
+  const int64_t K = gates_all.size(1);
+  Tensor sig = gates_all.slice(0, 0, 3 * n), g_i = gates_all.slice(0, 0, n), g_f = gates_all.slice(0, n, 2 * n),
+         g_o = gates_all.slice(0, 2 * n, 3 * n), g_g = gates_all.slice(0, 3 * n, 4 * n);
+  Tensor gates = gates_all;
+  for (int64_t j = start; j < stop; ++j) {
+    Tensor a = (j == start && first.has_value()) ? *first : at::addmm(held, w_fb, slots[j + in_off]);
+    Tensor x = a.tanh_();
+    for (int64_t layer = 0; layer < layers; ++layer) {
+      if (hs[layer].size(1) == K) {  // the same sums as addmm(addmm(b, W_hh h), W_ih x), in the buffer
+        at::addmm_out(gates, gates_bias[layer], w_hh[layer], hs[layer]).addmm_(w_ih[layer], x);
+      } else {  // a batch-1 state broadcast against the K columns of x
+        at::addmm_out(gates, at::addmm(b[layer], w_hh[layer], hs[layer]), w_ih[layer], x);
+      }
+      sig.sigmoid_();
+      Tensor g = g_g.tanh_();
+      Tensor c_new = at::mul(g_f, cs[layer]).addcmul_(g_i, g);
+      Tensor h_new;
+      if (layer == layers - 1) {
+        h_new = outs[j + out_off];
+        at::tanh_out(h_new, c_new).mul_(g_o);
+      } else {
+        h_new = at::tanh(c_new).mul_(g_o);
+      }
+      hs[layer] = h_new;
+      cs[layer] = c_new;
+      x = h_new;
+    }
+  }
+  return {hs, cs};
+}

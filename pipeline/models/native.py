@@ -1,0 +1,89 @@
+"""The C++ build of the rollout loops (``csrc/``), compiled once per machine by
+:func:`torch.utils.cpp_extension.load` (needs a C++ compiler and ninja, the ``ninja``
+package): :class:`pipeline.models.fused.Rollout`'s forward and backward (the training step)
+and :class:`pipeline.models.lstm.LSTMDynamics`' inference fast path (the history's
+wavefront and the recursive steps: every MPC decision).
+
+Why: at the paper's sizes a training step or a decision is bound by the number of tensor
+operations, and from Python each costs the interpreter's and the binding's overhead on top
+of ATen's.  The C++ functions make the same ATen calls in the same order on the same
+tensors, so they give the same bits (``tests/test_native.py``) and no file depends on which
+path ran.  Without a compiler, or with ``CUTTING_DYNAMICS_NO_CPP=1``, the Python loops run.
+
+The build lives in ``TORCH_EXTENSIONS_DIR`` (default ``~/.cache/torch_extensions``) under a
+name made from the sources' hash, compiled from a copy of them there: every clone and run
+directory with the same sources shares one build, and a changed source gets its own.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import logging
+import os
+import shutil
+import sys
+from pathlib import Path
+from types import ModuleType
+from typing import List, Optional
+
+log = logging.getLogger(__name__)
+
+CODE_DEPS = ("csrc",)  # pipeline.dvcgen: the sources compiled here are code of every stage that imports this
+CSRC = Path(__file__).with_name("csrc")
+SOURCES = ("loops.h", "fused_rollout.cpp", "lstm_fast.cpp", "bindings.cpp")
+DISABLE_ENV = "CUTTING_DYNAMICS_NO_CPP"
+
+
+def _ninja_on_path() -> None:
+    """The ``ninja`` wheel's binary on ``PATH`` when no system ninja is (torch looks it up there)."""
+    if shutil.which("ninja"):
+        return
+    try:
+        import ninja
+    except ImportError:
+        return
+    os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
+
+
+def _staged_sources(root: Path, digest: str) -> List[str]:
+    """The sources copied once into ``root/src-<digest>`` (written to a temporary name, then
+    renamed: a concurrent process sees all of them or none)."""
+    src = root / f"src-{digest}"
+    if not src.is_dir():
+        tmp = root / f"src-{digest}.{os.getpid()}.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for name in SOURCES:
+            shutil.copy2(CSRC / name, tmp / name)
+        try:
+            tmp.rename(src)
+        except OSError:  # another process staged it first
+            shutil.rmtree(tmp, ignore_errors=True)
+    return [str(src / name) for name in SOURCES if name.endswith(".cpp")]
+
+
+@functools.lru_cache(maxsize=None)
+def extension() -> Optional[ModuleType]:
+    """The compiled module (``forward``, ``backward``, ``lstm_wavefront``,
+    ``lstm_fast_steps``), or None: then the Python loops run (the same numbers, slower)."""
+    if os.environ.get(DISABLE_ENV, "") not in ("", "0"):
+        return None
+    _ninja_on_path()
+    try:
+        from torch.utils.cpp_extension import get_default_build_root, load
+
+        digest = hashlib.sha256(b"".join((CSRC / n).read_bytes() for n in SOURCES)).hexdigest()[:16]
+        name = f"cutting_dynamics_loops_{digest}"
+        root = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()) / \
+            f"py{sys.version_info.major}{sys.version_info.minor}_cpu"
+        build = root / name
+        build.mkdir(parents=True, exist_ok=True)
+        sources = _staged_sources(root, digest)
+        log.info("rollout loops: loading the C++ build %s (compiled once per machine)", name)
+        return load(name=name, sources=sources, extra_cflags=["-O2"], build_directory=str(build), verbose=False)
+    except Exception as exc:  # no compiler, no ninja, a read-only cache: the Python loops do the same
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        log.warning("rollout loops: no C++ build (%s: %s); using the Python loops (same numbers, slower)",
+                    type(exc).__name__, first)
+        return None

@@ -1,0 +1,108 @@
+"""The C++ build of the rollout loops (pipeline/models/native.py) gives the same bits as the
+Python loops: the fused training rollout (pipeline/models/fused.py: predictions, losses and
+every weight gradient, for every fusable layout, with and without a prior, at H = 1 and
+H > 1) and the LSTM's inference fast path (pipeline/models/lstm.py: the MPC's decision, both
+pairings, a batch-1 and a batch-K history)."""
+
+import shutil
+
+import pytest
+import torch
+
+from pipeline.models import native, rollout as rollout_module
+from pipeline.models.ensemble import SeedEnsemble, _DirectContext
+from pipeline.models.fused import Rollout
+from pipeline.models.registry import build_model
+from pipeline.models.rollout import rollout
+
+M = 4
+
+needs_compiler = pytest.mark.skipif(shutil.which("c++") is None and shutil.which("g++") is None,
+                                    reason="no C++ compiler: the Python loops are the only path")
+
+
+def _ensemble(arch: str, E: int, dtype: torch.dtype) -> SeedEnsemble:
+    members = []
+    for seed in range(E):
+        torch.manual_seed(seed)
+        m = build_model(arch, M)
+        if arch == "lstm_dl":  # its output layer starts at zero: give the residual a gradient
+            torch.nn.init.normal_(m.output_layer.weight, std=0.3)
+        members.append(m.to(dtype))
+    return SeedEnsemble(members)
+
+
+def _python_only(monkeypatch) -> None:
+    monkeypatch.setattr(native, "extension", lambda: None)
+
+
+def _train_step(ens: SeedEnsemble, history, future, loss: bool):
+    E, B, H, _, _ = future.shape
+    f_r, dp = future[..., 6:9], future[..., :3]
+    target = dp.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1) if loss else None
+    ctx = _DirectContext()
+    with torch.no_grad():
+        out = ens._fused(history, f_r, target, None, ctx)
+        grad = torch.ones_like(out) if loss else torch.randn(out.shape, generator=torch.Generator().manual_seed(5),
+                                                                 dtype=out.dtype)
+        grads = Rollout.backward(ctx, grad)[5:]
+    return out, grads
+
+
+@needs_compiler
+def test_the_extension_builds():
+    assert native.extension() is not None, "the C++ rollout loops did not build (see the log's warning)"
+
+
+@needs_compiler
+@pytest.mark.parametrize("arch", ["lstm", "lstm_dl", "rnn"])
+@pytest.mark.parametrize("L,H", [(2, 1), (3, 4)])
+@pytest.mark.parametrize("loss", [True, False])
+def test_training_rollout_cpp_equals_python_bit_for_bit(arch, L, H, loss, monkeypatch):
+    assert native.extension() is not None
+    ens = _ensemble(arch, 2, torch.float32)
+    g = torch.Generator().manual_seed(1)
+    history, future = torch.randn(2, 6, L, M, 9, generator=g), torch.randn(2, 6, H, M, 9, generator=g)
+    out_cpp, grads_cpp = _train_step(ens, history, future, loss)
+    _python_only(monkeypatch)
+    out_py, grads_py = _train_step(ens, history, future, loss)
+    assert torch.equal(out_py, out_cpp)
+    assert len(grads_py) == len(grads_cpp) == len(list(ens.weights))
+    for a, b in zip(grads_py, grads_cpp):
+        assert a.shape == b.shape and torch.equal(a, b)
+
+
+@needs_compiler
+@pytest.mark.parametrize("pairing", ["paper", "next"])
+@pytest.mark.parametrize("B,L,held", [(1, 5, True), (1, 1, True), (7, 3, False)])
+@pytest.mark.parametrize("readout", [False, True])
+def test_lstm_fast_path_cpp_equals_python_bit_for_bit(pairing, B, L, held, readout, monkeypatch):
+    assert native.extension() is not None
+    torch.manual_seed(3)
+    model = build_model("lstm", M, pairing=pairing).eval()
+    K, H = 7, 5
+    g = torch.Generator().manual_seed(2)
+    history = torch.randn(B, L, M, 9, generator=g)
+    f_r = torch.randn(K, H, 1, 3, generator=g)
+    future = f_r.expand(K, H, M, 3) if held else torch.randn(K, H, M, 3, generator=g)
+    R = (torch.randn(H * 3 * M, 6, generator=g), torch.randn(6, generator=g)) if readout else None
+
+    def predict():
+        rollout_module._HISTORY = None  # each path encodes the history itself
+        with torch.inference_mode():
+            return [rollout(model, history, future, readout=R).clone() for _ in range(2)]
+
+    cpp = predict()
+    _python_only(monkeypatch)
+    py = predict()
+    for a, b in zip(cpp, py):
+        assert torch.equal(a, b)
+
+
+def test_disabled_by_the_environment(monkeypatch):
+    native.extension.cache_clear()
+    monkeypatch.setenv(native.DISABLE_ENV, "1")
+    try:
+        assert native.extension() is None
+    finally:
+        native.extension.cache_clear()
