@@ -106,3 +106,24 @@ def test_disabled_by_the_environment(monkeypatch):
         assert native.extension() is None
     finally:
         native.extension.cache_clear()
+
+
+@needs_compiler
+@pytest.mark.parametrize("name", ["lstm_c", "rnn", "lstm_dl"])
+def test_a_trained_variant_is_the_same_bytes_either_way(tmp_path, blocks_dir, monkeypatch, name):
+    """train_variant with the C++ loops and with the Python loops: the same weights and curve."""
+    from pipeline.config import PROJECT_ROOT, load_params
+    from pipeline.models.train import train_variant
+
+    params = load_params(PROJECT_ROOT, profiles=["test"])
+    assert native.extension() is not None
+    cpp = train_variant(params, name, blocks_dir, tmp_path / "cpp", seed=0, cache_dir=tmp_path / "c1")
+    _python_only(monkeypatch)
+    py = train_variant(params, name, blocks_dir, tmp_path / "py", seed=0, cache_dir=tmp_path / "c2")
+    assert cpp["curve"] == py["curve"] and cpp["val_loss"] == py["val_loss"]
+    a = torch.load(tmp_path / "cpp" / "model.pt", weights_only=False)
+    b = torch.load(tmp_path / "py" / "model.pt", weights_only=False)
+    state_a, state_b = a["state_dict"], b["state_dict"]
+    assert state_a.keys() == state_b.keys()
+    for k in state_a:
+        assert torch.equal(state_a[k], state_b[k]), k
