@@ -220,6 +220,11 @@ def test_identified_law_mpc_fits_its_lag_on_the_train_blocks(params, tmp_path):
     short = dataclasses.replace(params, mpc=dataclasses.replace(params.mpc, timeout_s=0.5))
     (r,) = run_closed_loop(short, "damping_law_identified", None, classes=["eggplant"], trials_per_class=1,
                            workers=1, stats_path=blocks / "stats.json")
+    # 2 workers (2 trials) get the main process's fitted law (the lag fitted once): the same first trial
+    r2, _ = run_closed_loop(short, "damping_law_identified", None, classes=["eggplant"], trials_per_class=2,
+                            workers=2, stats_path=blocks / "stats.json")
+    np.testing.assert_array_equal(r.p_z, r2.p_z)
+    np.testing.assert_array_equal(r.f_r_z, r2.f_r_z)
     spec = plan_trials(short, ["eggplant"], 1)[0]
     assert r.controller == "damping_law_identified" and r.seed == spec.seed and r.size == spec.size
     assert r.n_decisions == -(-len(r.t) // params.preprocess.block_size) and r.p_z[-1] < r.p_z[0]

@@ -249,7 +249,10 @@ class TrialRunner:
     """Runs trials of one controller in this process: one env, the model loaded once."""
 
     def __init__(self, params: Params, controller: str, model_dir: Optional[Path],
-                 stats_path: Optional[Path] = None, push_force: Optional[float] = None) -> None:
+                 stats_path: Optional[Path] = None, push_force: Optional[float] = None,
+                 model: Optional[torch.nn.Module] = None) -> None:
+        """``model``: the MPC's model prepared by another runner of the same arguments (a
+        worker gets the main process's, so the identified law's velocity lag is fitted once)."""
         if controller not in CONTROLLERS:
             raise ValueError(f"controller: '{controller}' is not one of {', '.join(CONTROLLERS)}")
         if controller == "push" and push_force is None:
@@ -260,12 +263,14 @@ class TrialRunner:
         self.model = self.normalizer = self.predictor = None
         if controller in MODEL_CONTROLLERS:
             self.normalizer = _load_normalizer(stats_path)
-        if controller == "mpc":
+        if model is not None and controller in ("mpc", "damping_law_identified"):
+            self.model = model
+        elif controller == "mpc":
             self.model = _load_learned_model(params, model_dir)
-        elif controller == "damping_law":
-            self.predictor = damping_law_predictor(params, self.normalizer)
         elif controller == "damping_law_identified":
             self.model = _identified_law(params, self.normalizer, stats_path)
+        if controller == "damping_law":
+            self.predictor = damping_law_predictor(params, self.normalizer)
         self._env = None
 
     @property
@@ -389,9 +394,9 @@ _WORKER: Dict[str, TrialRunner] = {}
 
 
 def _init_worker(params: Params, controller: str, model_dir: Optional[Path], stats_path: Optional[Path],
-                 push_force: Optional[float] = None) -> None:
+                 push_force: Optional[float] = None, model: Optional[torch.nn.Module] = None) -> None:
     torch.set_num_threads(1)  # each worker one core; results identical to a 1-worker run
-    _WORKER["runner"] = TrialRunner(params, controller, model_dir, stats_path, push_force)
+    _WORKER["runner"] = TrialRunner(params, controller, model_dir, stats_path, push_force, model)
 
 
 def _run_in_worker(spec: TrialSpec) -> TrialResult:
@@ -432,10 +437,11 @@ def run_closed_loop(
             bar.close()
             runner.close()
             torch.set_num_threads(threads)
-    TrialRunner(params, controller, model_dir, stats_path, push_force)  # fail on bad input before spawning
+    # fail on bad input before spawning; the workers get its model (loaded, or fitted, once)
+    model = TrialRunner(params, controller, model_dir, stats_path, push_force).model
     ctx = mp.get_context("spawn")
     with ctx.Pool(n_workers, initializer=_init_worker,
-                  initargs=(params, controller, model_dir, stats_path, push_force)) as pool:
+                  initargs=(params, controller, model_dir, stats_path, push_force, model)) as pool:
         try:
             return [_report(r, bar) for r in pool.imap(_run_in_worker, specs, chunksize=1)]
         finally:
