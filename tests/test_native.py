@@ -127,3 +127,25 @@ def test_a_trained_variant_is_the_same_bytes_either_way(tmp_path, blocks_dir, mo
     assert state_a.keys() == state_b.keys()
     for k in state_a:
         assert torch.equal(state_a[k], state_b[k]), k
+
+
+@needs_compiler
+def test_a_lock_left_by_a_killed_build_does_not_block(tmp_path, monkeypatch):
+    """A compile killed mid-way leaves torch's lock file behind: the next load goes on."""
+    import os
+
+    import torch.utils.cpp_extension as cpp_extension
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    calls = []
+    monkeypatch.setattr(cpp_extension, "load", lambda **kw: calls.append(kw) or "module")
+    native.extension.cache_clear()
+    try:
+        assert native.extension() == "module"
+        build = calls[0]["build_directory"]
+        open(os.path.join(build, "lock"), "w").close()  # what a killed compile leaves
+        native.extension.cache_clear()
+        assert native.extension() == "module" and not os.path.exists(os.path.join(build, "lock"))
+        assert all(os.path.exists(src) for src in calls[1]["sources"])  # the sources staged once, complete
+    finally:
+        native.extension.cache_clear()

@@ -17,6 +17,7 @@ directory with the same sources shares one build, and a changed source gets its 
 
 from __future__ import annotations
 
+import fcntl
 import functools
 import hashlib
 import logging
@@ -81,7 +82,14 @@ def extension() -> Optional[ModuleType]:
         build.mkdir(parents=True, exist_ok=True)
         sources = _staged_sources(root, digest)
         log.info("rollout loops: loading the C++ build %s (compiled once per machine)", name)
-        return load(name=name, sources=sources, extra_cflags=["-O2"], build_directory=str(build), verbose=False)
+        # torch's own lock is a file that a process killed mid-compile leaves behind (every
+        # later load would wait for it forever); a kernel lock dies with its process, and
+        # whoever holds it knows that a leftover file is stale
+        with open(root / f"{name}.flock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            (build / "lock").unlink(missing_ok=True)
+            return load(name=name, sources=sources, extra_cflags=["-O2"], build_directory=str(build),
+                        verbose=False)
     except Exception as exc:  # no compiler, no ninja, a read-only cache: the Python loops do the same
         first = str(exc).splitlines()[0] if str(exc) else ""
         log.warning("rollout loops: no C++ build (%s: %s); using the Python loops (same numbers, slower)",
