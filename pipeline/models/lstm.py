@@ -112,7 +112,7 @@ class LSTMDynamics(BlockDynamics):
         if ext is None or stop <= start:
             return super().fast_steps(weights, held, w_fb, slots, outs, state, start, stop, in_off, out_off, first)
         gates = weights.gates(slots[0].shape[1])  # K columns
-        w_ih, w_hh, b = (list(t) for t in zip(*weights.cells))
+        w_ih, w_hh, b = weights.by_kind
         hs, cs = ext.lstm_fast_steps(first, held, w_fb, list(slots), list(outs), [h for h, _ in state],
                                      [c for _, c in state], start, stop, in_off, out_off, w_ih, w_hh, b,
                                      gates.all, gates.bias, weights.hidden)
@@ -159,7 +159,7 @@ class LSTMDynamics(BlockDynamics):
         buf = weights.wave()
         ext = native.extension()
         if ext is not None:  # the same operations in C++ (pipeline.models.native)
-            ext.lstm_wavefront(a, n, *(list(t) for t in zip(*cells)), buf.gates, buf.c, buf.h, weights.hidden)
+            ext.lstm_wavefront(a, n, *weights.by_kind, buf.gates, buf.c, buf.h, weights.hidden)
             return buf.layer_h[nl - 1], [(buf.layer_h[layer], buf.layer_c[layer]) for layer in range(nl)]
         w_ih0, w_hh0, b0 = cells[0]
         blocks = torch.addmm(b0, w_ih0, torch.tanh(a)).tensor_split(n, dim=1)  # layer 0's input gates, 4H x 1 each
@@ -249,6 +249,8 @@ class FastCells:
     def __init__(self, cells: List[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]], hidden: int) -> None:
         self.cells = cells
         self.hidden = hidden
+        # the same weights grouped by kind, (W_ih per layer, W_hh per layer, b per layer): the C++ loops' arguments
+        self.by_kind: Tuple[List[torch.Tensor], ...] = tuple(list(t) for t in zip(*cells))
         self._buffers: Dict[Tuple[int, bool], GateBuffer] = {}
         self._waves: Dict[bool, WaveBuffer] = {}
 

@@ -276,6 +276,5 @@ TensorList backward(const std::shared_ptr<Saved>& sp, Tensor grad_preds, const T
     grads.push_back(at::bmm(d_all, tr(at::cat(s.dec_io[i], 2))));
     grads.push_back(d_all.sum(2));
   }
-  sp->enc_hist.clear();  // the graph is used once
   return grads;
 }
