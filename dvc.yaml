@@ -144,7 +144,7 @@ stages:
         - data/blocks
       params:
         - models.${key}
-        - train.seeds            # every train key but train.workers (the results do not depend on it)
+        - train.seeds            # every train key but train.workers and train.steps_per_batch (the results do not depend on them)
         - train.horizon
         - train.epochs_per_horizon
         - train.final_epochs

@@ -204,6 +204,7 @@ train:
   batch_size: 64             # ~2 s per paper-size epoch; larger batches learn less at lr 1e-4 (docs/models.md)
   num_threads: 1             # torch threads per training process
   workers: 2                 # processes training a variant's seeds at once (results do not depend on it)
+  steps_per_batch: 32        # optimizer steps per Lightning batch (its loop costs ~0.4 ms a batch); results do not depend on it
   max_train_samples: 0
   pairing: paper             # v_b of block b: paper = its own f_r (the paper's); next = f_r of the predicted block (leaks tracking feedback)
   early_stopping: true       # keep the weights of the best val_loss_h epoch at the final horizon

@@ -236,6 +236,8 @@ class TrainConfig:
     batch_size: int = _f(64, ge=1)
     num_threads: int = _f(1, ge=1)
     workers: int = _f(2, ge=1)  # processes training seeds at once (results do not depend on it)
+    # optimizer steps per Lightning batch: its loop's per-batch cost paid once for several (results do not depend on it)
+    steps_per_batch: int = _f(32, ge=1)
     max_train_samples: int = _f(0, ge=0)  # 0 = all; profiles shrink it
     # which f_r goes with block k to predict block k+1 (pipeline/models/base.py): paper = f_r_k
     # (the paper's v_b); next = f_r_{k+1} (leaks the tracking controller's feedback)

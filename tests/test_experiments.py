@@ -124,11 +124,13 @@ def test_exp_run_compares_with_the_baseline(project):
     assert any(k.startswith("test_mse") for k in by_gamma[0.3][1]), by_gamma[0.3][1]
 
 
-def test_train_stage_reads_every_train_key_but_workers():
+def test_train_stage_reads_every_train_key_but_the_speed_ones():
     import yaml
 
     from pipeline.config import TrainConfig
 
     stage = yaml.safe_load((PROJECT_ROOT / "dvc.yaml").read_text())["stages"]["train"]["do"]
     listed = {p for p in stage["params"] if isinstance(p, str) and p.startswith("train.")}
-    assert listed == {f"train.{f}" for f in TrainConfig.__dataclass_fields__ if f != "workers"}
+    # the results depend on neither (tests/test_ensemble.py, tests/test_train*.py)
+    speed = {"workers", "steps_per_batch"}
+    assert listed == {f"train.{f}" for f in TrainConfig.__dataclass_fields__ if f not in speed}

@@ -180,6 +180,49 @@ def test_train_seeds_layout_and_workers(tmp_path, blocks_dir):
                     "lstm", blocks_dir, tmp_path / "x", tmp_path / "xl")
 
 
+class FirstBatches(pl.Callback):
+    """The first optimizer step's history batch of every epoch."""
+
+    def __init__(self) -> None:
+        self.seen = []
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        if batch_idx == 0:
+            self.seen.append(batch[0][0].clone())  # a StepChunks item: its first batch
+
+
+def test_every_epoch_reshuffles_and_steps_per_batch_changes_nothing(tmp_path, blocks_dir):
+    """Lightning's per-epoch set_epoch reaches the members' shuffles (each epoch its own
+    batches, those of EpochShuffle(seed, epoch)), and grouping the optimizer steps into
+    Lightning batches (train.steps_per_batch) gives the same files, the DVCLive step still
+    counting optimizer steps."""
+    from pipeline.data.datasets import EnsembleBatches
+
+    runs = {}
+    for k in (1, 3):
+        p = load_params(PROJECT_ROOT, profiles=["test"], overrides=["train.seeds=[4]", f"train.steps_per_batch={k}"])
+        first = FirstBatches()
+        root = tmp_path / f"k{k}"
+        train_variant(p, "lstm", blocks_dir, root / "m", seed=4, callbacks=[first], live_dir=root / "live",
+                      cache_dir=tmp_path / "cache")
+        runs[k] = first.seen
+    windows = BlockWindows(blocks_dir / "train.npz", p.preprocess.history_blocks, p.train.horizon)
+    order = EnsembleBatches(len(windows), [4], p.train.batch_size)
+    expected = []
+    for epoch in (0, 1):
+        order.set_epoch(epoch)
+        expected.append(windows.batch(next(iter(order)))[0])
+    assert not torch.equal(expected[0], expected[1])
+    for k, seen in runs.items():
+        assert len(seen) == 2 and all(torch.equal(a, b) for a, b in zip(seen, expected)), k
+    assert _digest(tmp_path / "k1") == _digest(tmp_path / "k3")
+    steps_per_epoch = -(-len(windows) // p.train.batch_size)
+    assert steps_per_epoch > 3  # several Lightning batches of k = 3 per epoch
+    loss = (tmp_path / "k3" / "live" / "plots" / "metrics" / "train" / "loss.tsv").read_text().splitlines()
+    assert [int(r.split("\t")[0]) for r in loss[1:]] == [steps_per_epoch - 1, 2 * steps_per_epoch - 1]
+    assert [r["epoch"] for r in read_curve(tmp_path / "k3" / "live")] == [0, 1]
+
+
 def _curve_rows(path):
     return [{k: (int(v) if k in ("epoch", "horizon") else float(v)) for k, v in row.items()} for row in _curve(path)]
 

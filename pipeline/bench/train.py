@@ -44,6 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--arch", default="lstm", choices=("lstm", "rnn"))
     parser.add_argument("--epochs", type=int, default=3, help="timed epochs per loop (after one warm-up)")
     parser.add_argument("--batch-size", type=int, default=0, help="0 = train.batch_size of params.yaml")
+    parser.add_argument("--steps-per-batch", type=int, default=0,
+                        help="optimizer steps per Lightning batch; 0 = train.steps_per_batch of params.yaml")
     parser.add_argument("--scale", type=float, default=1.0, help="fraction of the paper's data size")
     parser.add_argument("--seeds", type=int, default=3, help="seeds trained together (0 = skip that part)")
 
@@ -97,6 +99,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     params = load_params(PROJECT_ROOT)
     tc, L, H, M = params.train, params.preprocess.history_blocks, params.train.horizon, params.preprocess.block_size
     batch = args.batch_size or tc.batch_size
+    steps_per_batch = args.steps_per_batch or tc.steps_per_batch
     torch.set_num_threads(tc.num_threads)
     cfg = next(m for m in params.models.values() if m.arch == args.arch)
     rng = np.random.default_rng(0)
@@ -116,7 +119,8 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
             pl.seed_everything(0, verbose=False)
             module = DynamicsModule(SeedEnsemble([build_model(args.arch, M)]), cfg.lr, cfg.weight_decay, H)
             trainer = make_trainer(Curriculum([Phase(H, epochs, cfg.lr, cfg.weight_decay)]), [timer], d / "ckpt")
-            trainer.fit(module, window_loader(train_set, batch, shuffle_seed=0), window_loader(val_set, VAL_BATCH))
+            trainer.fit(module, window_loader(train_set, batch, shuffle_seed=0, steps_per_batch=steps_per_batch),
+                        window_loader(val_set, VAL_BATCH))
         # min over epochs: the least disturbed by other load; the ratio pairs adjacent epochs
         lightning_s, plain_s = min(timer.lightning_s[1:]), min(timer.plain_s[1:])
         ratio = float(np.median(np.array(timer.lightning_s[1:]) / np.array(timer.plain_s[1:])))

@@ -8,9 +8,10 @@ is gathered with one fancy index, so a DataLoader with a batch sampler (and
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, List, Optional, Sequence, Tuple
+from typing import Any, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -271,39 +272,99 @@ class EpochShuffle(Sampler[int]):
         return iter(torch.randperm(self.n, generator=g).tolist())
 
 
-class EnsembleBatches(Sampler[torch.Tensor]):
-    """Per step an ``E x B`` index: row ``e`` is the batch of :class:`EpochShuffle` with
-    ``seeds[e]`` (the batches a single-seed run of that seed sees), so each member of a
-    :class:`~pipeline.models.ensemble.SeedEnsemble` trains on its own shuffle.  Lightning calls
-    ``set_epoch`` on the DataLoader's ``batch_sampler``."""
+class EnsembleShuffle(Sampler[torch.Tensor]):
+    """The :class:`EpochShuffle` of each of ``seeds``, one row per member: iterating gives the
+    ``E`` indices of each position (``orders()`` the whole ``E x n`` table)."""
 
-    def __init__(self, n: int, seeds: Sequence[int], batch_size: int) -> None:
+    def __init__(self, n: int, seeds: Sequence[int]) -> None:
         self.shuffles = [EpochShuffle(n, s) for s in seeds]
-        self.n, self.batch_size = n, batch_size
+        self.n = n
 
     def set_epoch(self, epoch: int) -> None:
         for s in self.shuffles:
             s.set_epoch(epoch)
 
     def __len__(self) -> int:
+        return self.n
+
+    def orders(self) -> torch.Tensor:
+        """``E x n``: row ``e`` is the permutation of ``seeds[e]`` at the current epoch."""
+        return torch.tensor([list(s) for s in self.shuffles], dtype=torch.int64)
+
+    def __iter__(self) -> Iterator[torch.Tensor]:
+        return iter(self.orders().t())
+
+
+class EnsembleBatches(Sampler[torch.Tensor]):
+    """Per step an ``E x B`` index: row ``e`` is the batch of :class:`EpochShuffle` with
+    ``seeds[e]`` (the batches a single-seed run of that seed sees), so each member of a
+    :class:`~pipeline.models.ensemble.SeedEnsemble` trains on its own shuffle.
+
+    Lightning calls ``set_epoch`` at every epoch start on the DataLoader's
+    ``batch_sampler.sampler`` (not on the batch sampler itself), hence :attr:`sampler`:
+    without it every epoch would see epoch 0's batches."""
+
+    def __init__(self, n: int, seeds: Sequence[int], batch_size: int) -> None:
+        self.sampler = EnsembleShuffle(n, seeds)
+        self.n, self.batch_size = n, batch_size
+
+    def set_epoch(self, epoch: int) -> None:
+        self.sampler.set_epoch(epoch)
+
+    def __len__(self) -> int:
         return (self.n + self.batch_size - 1) // self.batch_size
 
     def __iter__(self) -> Iterator[torch.Tensor]:
-        orders = torch.tensor([list(s) for s in self.shuffles], dtype=torch.int64)  # E x n
-        return iter(orders.split(self.batch_size, dim=1))
+        return iter(self.sampler.orders().split(self.batch_size, dim=1))
+
+
+class StepChunks:
+    """``steps`` consecutive batches of ``loader`` as one item, a list of ``steps`` batches
+    (fewer at the end of an epoch): one Lightning batch for ``steps`` optimizer steps.
+
+    Lightning's loop costs about 0.4 ms per batch (its hooks, the fetch, the progress
+    tracking), a sixth of a paper-size step.  :meth:`DynamicsModule.training_step` takes one
+    optimizer step per batch of the list, so the steps, their batches and their order are
+    the loader's: the weights do not depend on ``steps``.  :attr:`sampler` and
+    :attr:`batch_sampler` are the loader's, so Lightning's ``set_epoch`` at each epoch start
+    reaches the shuffle."""
+
+    def __init__(self, loader: DataLoader, steps: int) -> None:
+        if steps < 1:
+            raise ValueError(f"StepChunks: steps must be >= 1, got {steps}")
+        self.loader, self.steps = loader, steps
+
+    @property
+    def sampler(self) -> Any:
+        return self.loader.sampler
+
+    @property
+    def batch_sampler(self) -> Any:
+        return self.loader.batch_sampler
+
+    def __len__(self) -> int:
+        return -(-len(self.loader) // self.steps)
+
+    def __iter__(self) -> Iterator[List[Window]]:
+        batches = iter(self.loader)
+        while chunk := list(itertools.islice(batches, self.steps)):
+            yield chunk
 
 
 def window_loader(dataset: BlockWindows | AnnotatedWindows, batch_size: int, shuffle_seed: Optional[int] = None,
-                  ensemble_seeds: Optional[Sequence[int]] = None) -> DataLoader:
+                  ensemble_seeds: Optional[Sequence[int]] = None, steps_per_batch: int = 0) -> DataLoader | StepChunks:
     """Batches of windows, gathered in one index per batch (no per-sample collation).
 
     ``shuffle_seed``: shuffle with :class:`EpochShuffle` (training); None keeps the order.
     ``ensemble_seeds``: ``E x B`` batches, one shuffle per seed (:class:`EnsembleBatches`).
+    ``steps_per_batch`` > 0: lists of that many batches (:class:`StepChunks`, training).
     """
     if ensemble_seeds is not None:
-        return DataLoader(dataset, batch_sampler=EnsembleBatches(len(dataset), ensemble_seeds, batch_size),
-                          collate_fn=identity_collate, num_workers=0)
-    order: Sampler[int] = (SequentialSampler(dataset) if shuffle_seed is None
-                           else EpochShuffle(len(dataset), shuffle_seed))
-    return DataLoader(dataset, batch_sampler=BatchSampler(order, batch_size, drop_last=False),
-                      collate_fn=identity_collate, num_workers=0)
+        loader = DataLoader(dataset, batch_sampler=EnsembleBatches(len(dataset), ensemble_seeds, batch_size),
+                            collate_fn=identity_collate, num_workers=0)
+    else:
+        order: Sampler[int] = (SequentialSampler(dataset) if shuffle_seed is None
+                               else EpochShuffle(len(dataset), shuffle_seed))
+        loader = DataLoader(dataset, batch_sampler=BatchSampler(order, batch_size, drop_last=False),
+                            collate_fn=identity_collate, num_workers=0)
+    return StepChunks(loader, steps_per_batch) if steps_per_batch else loader

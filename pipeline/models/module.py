@@ -7,7 +7,8 @@ each member gets the gradient of its own loss.  ``horizon`` is set each epoch by
 :class:`~pipeline.models.curriculum.Curriculum` callback.  Validation rolls out to
 ``max_horizon`` (``train.horizon``) once and reports both the loss at the current horizon
 (``val_loss``) and at ``max_horizon`` (``val_loss_h``, comparable across epochs: monitor it
-for pruning/early stopping).  ``train_loss``, ``horizon`` and ``lr`` are logged per epoch.
+for pruning/early stopping).  ``train_loss``, ``horizon`` and ``lr`` are logged per epoch, with ``step`` (the epoch's last
+optimizer step) and ``epoch`` as the loggers' axis.
 
 Metric names: one member logs ``train_loss``, ``val_loss``, ``val_loss_h``; with several, each
 is prefixed by its seed (``seed3/val_loss``) and :class:`~pipeline.models.train.SeedLogger`
@@ -20,6 +21,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import lightning.pytorch as pl
 import torch
+from lightning.pytorch.core.optimizer import LightningOptimizer
 
 from pipeline.data.blocks import FEATURES
 from pipeline.models.base import BlockDynamics
@@ -71,7 +73,15 @@ class DynamicsModule(pl.LightningModule):
         # differently by their position, so the ensemble's grouping would change the files
         return torch.optim.Adam(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay, foreach=True)
 
-    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+    def training_step(self, batch: Batch | List[Batch], batch_idx: int) -> torch.Tensor:
+        """One optimizer step per batch; a list of batches (a
+        :class:`~pipeline.data.datasets.StepChunks` item) takes them in order."""
+        opt = self.optimizers()
+        for step_batch in (batch if isinstance(batch, list) else [batch]):
+            loss = self._optimizer_step(opt, step_batch)
+        return loss
+
+    def _optimizer_step(self, opt: LightningOptimizer, batch: Batch) -> torch.Tensor:
         history, future = batch[0], batch[1]
         prior = batch[3] if len(batch) > 3 else None  # AnnotatedWindows: the window_prior rows
         if history.dim() == 4:  # a single member's B x ... batch
@@ -79,7 +89,6 @@ class DynamicsModule(pl.LightningModule):
             prior = prior.unsqueeze(0) if prior is not None else None
         # manual optimization: the same zero_grad / backward / step as Lightning's automatic
         # loop, without its closure and hook machinery (a third of a step at these sizes)
-        opt = self.optimizers()
         opt.zero_grad()
         # the gradients of the members' summed loss without autograd's engine (the fused
         # rollout's backward called directly; the same numbers)
@@ -98,6 +107,14 @@ class DynamicsModule(pl.LightningModule):
     def on_train_epoch_end(self) -> None:
         for e, m in enumerate(self.member_metrics()):
             self.log(self.metric_name("train_loss", e), m["train_loss"])
+        self._log_axis()
+
+    def _log_axis(self) -> None:
+        """The loggers' x axis: ``step`` = the epoch's last optimizer step (0-based; Lightning
+        uses a logged ``step`` as the logger's step instead of its count of batches, which are
+        several optimizer steps each with StepChunks), and ``epoch``."""
+        self.log("step", float(self.trainer.global_step - 1))
+        self.log("epoch", float(self.current_epoch))
 
     def on_validation_epoch_start(self) -> None:
         E = self.model.size
@@ -120,6 +137,7 @@ class DynamicsModule(pl.LightningModule):
         for e, m in enumerate(self.member_metrics()):
             self.log(self.metric_name("val_loss", e), m["val_loss"])
             self.log(self.metric_name("val_loss_h", e), m["val_loss_h"])
+        self._log_axis()
 
     def current_lr(self) -> float:
         return float(self.optimizers(use_pl_optimizer=False).param_groups[0]["lr"])

@@ -106,11 +106,24 @@ class StageLive(Live):
         self._dvc_file = "dvc.yaml"  # not written: dvcyaml=None
 
 
+class EpochLogger(DVCLiveLogger):
+    """DVCLive's Lightning logger for the module's per-epoch metrics.  The module logs the
+    axis itself (``step`` = the epoch's last optimizer step, ``epoch``): Lightning's default
+    step counts its batches, several optimizer steps each with
+    :class:`~pipeline.data.datasets.StepChunks`.  ``epoch`` arrives as a float (every logged
+    value does) and is written as the integer it is."""
+
+    def log_metrics(self, metrics: Dict[str, Any], step: Optional[int] = None) -> None:
+        if "epoch" in metrics:
+            metrics = {**metrics, "epoch": int(metrics["epoch"])}
+        super().log_metrics(metrics, step)
+
+
 def live_logger(live_dir: Path, resume: bool) -> DVCLiveLogger:
     """DVCLive's Lightning logger writing only into ``live_dir``: no ``dvc.yaml`` of its own,
     no experiment commit, no report; ``resume`` appends to an interrupted run's files."""
-    return DVCLiveLogger(experiment=StageLive(dir=str(live_dir), resume=resume, save_dvc_exp=False,
-                                              dvcyaml=None, report=None))
+    return EpochLogger(experiment=StageLive(dir=str(live_dir), resume=resume, save_dvc_exp=False,
+                                            dvcyaml=None, report=None))
 
 
 # DVCLive's names of the module's metrics (it turns ``val_loss`` into ``val/loss``)
@@ -232,7 +245,7 @@ def train_variant(
                        resume=resume, cache_dir=cache_dir, progress=progress, position=position)[seed]
 
 
-class SeedLogger(DVCLiveLogger):
+class SeedLogger(EpochLogger):
     """DVCLive's Lightning logger for one seed of an ensemble run: it keeps the metrics named
     ``seed<s>/...`` (prefix removed) and the shared ones (no ``seed`` prefix), drops the
     other seeds'."""
@@ -326,7 +339,8 @@ def train_group(
         val_data = val_set if val_prior is None else AnnotatedWindows(val_set, val_prior)
         trainer.fit(
             module,
-            train_dataloaders=window_loader(train_data, tc.batch_size, ensemble_seeds=seeds),
+            train_dataloaders=window_loader(train_data, tc.batch_size, ensemble_seeds=seeds,
+                                            steps_per_batch=tc.steps_per_batch),
             val_dataloaders=window_loader(val_data, VAL_BATCH),
             ckpt_path=str(last) if resumed else None,
         )
