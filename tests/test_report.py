@@ -325,7 +325,7 @@ def test_prediction_targets_are_computed_from_the_files(tmp_path, params):
     make_run(tmp_path, np.random.default_rng(4), skip_eval=())
     hk = f"h{params.evaluate.test_horizon}"
 
-    def set_eval(name, tracking, exploration, curve=(0.1, 0.2, 0.3), ranking=(0.9, 0.7)):
+    def set_eval(name, tracking, exploration, curve=(0.001, 0.002, 0.003), ranking=(0.9, 0.7)):
         src = tmp_path / "metrics" / "evaluate" / "lstm.json"
         m = json.loads(src.read_text())
         m["test_mse_mm2"] = {r: {ro: {"h1": v, hk: 2 * v} for ro in ("seen", "unseen", "total")}
@@ -337,17 +337,21 @@ def test_prediction_targets_are_computed_from_the_files(tmp_path, params):
     set_eval("const_velocity", 0.9, 0.9)
     set_eval("damping_law", 0.3, 0.3)
     set_eval("lstm", 0.2, 0.2)
-    set_eval("lstm_next", 5.0, 0.25, ranking=(0.85, 0.65))
+    set_eval("lstm_next", 5.0, 0.25, curve=(0.01, 0.02, 0.03), ranking=(0.85, 0.65))
 
     def verdicts(name):
         label = params.models[name].label
         return [c["met"] for c in rp.prediction_target_checks(rp.load_run(params, tmp_path)) if c["model"] == label]
 
+    # the ranking target is asked of the best variant by validation MSE (lstm) and of LSTM-lr-c
+    assert rp.best_by_validation(rp.load_run(params, tmp_path)).name == "lstm"
     assert verdicts("lstm") == [True, True, True]
-    assert verdicts("lstm_next") == [True, True, True]  # its 5.0 tracking cells are not counted
-    set_eval("lstm", 0.2, 0.35, curve=(0.2, 0.1, 0.3), ranking=(0.9, 0.5))  # loses on exploration, dips, ranks badly
+    assert verdicts("lstm_next") == [True, True]  # its 5.0 tracking cells are not counted; no ranking check
+    assert len(verdicts("lstm_lr_c")) == 3 and len(verdicts("rnn")) == 2
+    set_eval("lstm", 0.2, 0.35, curve=(0.002, 0.001, 0.003), ranking=(0.9, 0.5))  # loses on exploration, dips, ranks badly
     assert verdicts("lstm") == [False, False, False]
-    set_eval("lstm_next", 0.1, 0.31)  # now worse than the damping law where it is judged
-    assert verdicts("lstm_next")[0] is False
+    set_eval("lstm_next", 0.1, 0.31, curve=(0.0005, 0.001, 0.002))  # worse than the damping law where judged; the best
+    assert rp.best_by_validation(rp.load_run(params, tmp_path)).name == "lstm_next"
+    assert verdicts("lstm_next")[0] is False and len(verdicts("lstm_next")) == 3 and len(verdicts("lstm")) == 2
     md = rp.write_report(params, tmp_path, "reports").read_text()
     assert "### Targets (issue #12)" in md and "exploration/seen/h1 vs Damping law" in md

@@ -744,15 +744,26 @@ def _dips(curve: Optional[Sequence[float]]) -> List[str]:
     return [f"h{i + 1} {fmt(c[i])} > h{i + 2} {fmt(c[i + 1])}" for i in range(len(c) - 1) if c[i + 1] < c[i]]
 
 
+def best_by_validation(run: RunFiles) -> Optional[Variant]:
+    """The learned variant of lowest validation MSE over the first ``test_horizon`` blocks
+    (the validation split holds seen classes only: the unseen ones choose nothing)."""
+    H = run.test_horizon or 1
+    scored = [(sum(c[:H]) / len(c[:H]), v) for v in run.variants
+              if v.evaluate is not None and (c := v.evaluate.get("val_mse_by_horizon_mm2"))]
+    return min(scored, key=lambda sv: sv[0])[1] if scored else None
+
+
 def prediction_target_checks(run: RunFiles) -> List[Dict[str, Any]]:
     """Issue #12's prediction targets for every learned variant, from the evaluate files:
     better than constant velocity and the damping law at h1 and hH on seen and unseen classes
     (in both regimes; a ``next``-pairing variant in the exploration regime only, where its
     force input is not feedback), the validation MSE growing with the horizon, and the ranking
-    Spearman >= 0.8 seen / 0.6 unseen (asked of the best variant and LSTM-lr-c).  Each check:
+    Spearman >= 0.8 seen / 0.6 unseen (asked of :func:`best_by_validation` and LSTM-lr-c,
+    so the other variants have no ranking check).  Each check:
     ``{"model", "target", "measured", "met"}``, ``met`` None when an input did not run."""
     hk = f"h{run.test_horizon}"
     bases = [b for b in (run.eval_baseline, run.damping_baseline) if b is not None and b.evaluate is not None]
+    ranked = {PAPER_BEST} | ({best.name} if (best := best_by_validation(run)) is not None else set())
     checks: List[Dict[str, Any]] = []
     for v in run.variants:
         add = _check_adder(checks, v)
@@ -779,9 +790,12 @@ def prediction_target_checks(run: RunFiles) -> List[Dict[str, Any]]:
         add("validation MSE grows with the horizon",
             f"{'; '.join(dips) or 'monotone'}" + (f" (per regime: {regime_text})" if regime_text else ""),
             None if not curve else not dips)
+        if v.name not in ranked:  # asked of these two only; the ranking table shows every variant
+            continue
         r = v.evaluate.get("ranking_spearman") or {}
         seen, unseen = r.get("seen"), r.get("unseen")
-        add("ranking Spearman >= 0.8 seen, >= 0.6 unseen (best variant, LSTM-lr-c)",
+        add("ranking Spearman >= 0.8 seen, >= 0.6 unseen (asked of the best variant by validation MSE, "
+            "and of LSTM-lr-c)",
             f"seen {fmt(seen)}, unseen {fmt(unseen)}",
             None if seen is None or unseen is None else bool(seen >= 0.8 and unseen >= 0.6))
     return checks
