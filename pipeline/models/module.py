@@ -7,8 +7,8 @@ each member gets the gradient of its own loss.  ``horizon`` is set each epoch by
 :class:`~pipeline.models.curriculum.Curriculum` callback.  Validation rolls out to
 ``max_horizon`` (``train.horizon``) once and reports both the loss at the current horizon
 (``val_loss``) and at ``max_horizon`` (``val_loss_h``, comparable across epochs: monitor it
-for pruning/early stopping).  ``train_loss``, ``horizon`` and ``lr`` are logged per epoch, with ``step`` (the epoch's last
-optimizer step) and ``epoch`` as the loggers' axis.
+for pruning/early stopping).  ``train_loss``, ``horizon`` and ``lr`` are logged per epoch,
+with ``step`` (the epoch's last optimizer step) and ``epoch`` as the loggers' axis.
 
 Metric names: one member logs ``train_loss``, ``val_loss``, ``val_loss_h``; with several, each
 is prefixed by its seed (``seed3/val_loss``) and :class:`~pipeline.models.train.SeedLogger`
