@@ -18,16 +18,16 @@ def test_stage_times_from_dvc_output():
         "Running stage 'collect@cake':\n", "> python stages/collect.py cake\n",
         "Running stage 'preprocess':\n", "Updating lock file 'dvc.lock'\n",
     ]
-    stages, total = repro.stage_times(iter(lines), lambda: next(ticks))
+    stages, total, startup = repro.stage_times(iter(lines), lambda: next(ticks))
     # readings: start 0, banana 1, cake 2, preprocess 3, end 4
     assert stages == [("collect@banana", 1.0), ("collect@cake", 1.0), ("preprocess", 1.0)]
-    assert total == 4.0
+    assert total == 4.0 and startup == 1.0  # DVC's own start, before its first stage
     assert repro.group_times(stages) == {"collect": 2.0, "preprocess": 1.0}
 
 
 def test_no_stage_run():
-    stages, total = repro.stage_times(iter(["Data and pipelines are up to date.\n"]), iter([0.0, 2.5]).__next__)
-    assert stages == [] and total == 2.5
+    stages, total, startup = repro.stage_times(iter(["Data and pipelines are up to date.\n"]), iter([0.0, 2.5]).__next__)
+    assert stages == [] and total == 2.5 and startup == 2.5
 
 
 @pytest.mark.slow
@@ -37,7 +37,8 @@ def test_repro_bench_on_the_test_profile(tmp_path):
     assert r["order"][0].startswith("collect@") and "report" in r["order"]
     n_classes = len(load_params(PROJECT_ROOT, profiles=["test"]).classes)
     assert len([s for s in r["order"] if s.startswith("collect@")]) == n_classes
-    assert abs(sum(r["stages"].values()) - r["total_s"]) < 1.0
+    # the stages and DVC's start-up before the first one make the run (start-up ~1 s idle)
+    assert abs(sum(r["stages"].values()) + r["startup_s"] - r["total_s"]) < 1e-6 and 0 < r["startup_s"] < 10
     assert all(s > 0 for s in r["stages"].values())
     assert "report" in repro.describe(r)
     assert (tmp_path / "copy" / "reports" / "report.md").exists()

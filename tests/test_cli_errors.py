@@ -18,6 +18,7 @@ from typing import Dict, List, Tuple
 import pytest
 import yaml
 
+from pipeline.bench import ENTRIES
 from pipeline.config import PROJECT_ROOT, load_params, write_profiled_params
 from pipeline.errors import EXIT_BAD_INPUT, ArgumentParser, cli, user_message
 
@@ -72,7 +73,7 @@ def _cases(good: Path, bad: Path) -> Dict[str, Tuple[List[str], Path, str]]:
                      f"error: --model: 'gru' is not a model variant (have {models})"),
         "arg-bench": (_module("pipeline.bench", "gpu"), good,
                       "error: python -m pipeline.bench: argument NAME: invalid choice: 'gpu' "
-                      "(choose from 'sim', 'preprocess', 'train', 'mpc', 'repro')"),
+                      f"(choose from {', '.join(repr(e) for e in ENTRIES)})"),
         "arg-recordings": (_module("pipeline.recordings", "export"), good,
                            "error: python -m pipeline.recordings: argument command: invalid choice: 'export' "
                            "(choose from 'import')"),
@@ -193,7 +194,6 @@ def test_argument_errors_are_one_line(capsys):
 
 # ---------------------------------------------------------------- python -m pipeline.bench
 def test_bench_help_describes_each_benchmark(capsys):
-    from pipeline.bench import ENTRIES
     from pipeline.bench.__main__ import build_parser
 
     parser, modules = build_parser()

@@ -5,4 +5,4 @@ and ``describe(result) -> str`` (the human-readable lines); ``add_arguments(pars
 optional.  ``--json`` prints the result dict as one JSON object, so numbers can be tracked.
 """
 
-ENTRIES = ("sim", "preprocess", "train", "mpc", "repro")
+ENTRIES = ("sim", "preprocess", "train", "step", "mpc", "repro")

@@ -58,24 +58,29 @@ def copy_project(dest: Path, profiles: Sequence[str], root: Path = PROJECT_ROOT)
     return dest
 
 
-def stage_times(lines: Iterable[str], clock: Callable[[], float]) -> Tuple[List[Tuple[str, float]], float]:
-    """``[(stage, seconds)]`` in run order and the total, from DVC's output ``lines``
-    (consumed as they are produced; ``clock()`` is read at each line and at the end)."""
+def stage_times(lines: Iterable[str], clock: Callable[[], float]) -> Tuple[List[Tuple[str, float]], float, float]:
+    """``[(stage, seconds)]`` in run order, the total and DVC's start-up (from the start to
+    its first ``Running stage`` line; the whole run when no stage runs), from DVC's output
+    ``lines`` (consumed as they are produced; ``clock()`` is read at each stage line and at
+    the end): start-up and stages add up to the total."""
     start = clock()
     stages: List[Tuple[str, float]] = []
     current: Optional[str] = None
     t_current = start
+    first: Optional[float] = None  # the first stage line's reading
     for line in lines:
         m = _RUNNING.search(line)
         if m:
             now = clock()
             if current is not None:
                 stages.append((current, now - t_current))
+            else:
+                first = now
             current, t_current = m.group(1), now
     end = clock()
     if current is not None:
         stages.append((current, end - t_current))
-    return stages, end - start
+    return stages, end - start, (end if first is None else first) - start
 
 
 def group_times(stages: Sequence[Tuple[str, float]]) -> Dict[str, float]:
@@ -115,7 +120,7 @@ def run(args: argparse.Namespace) -> dict:
         proc = subprocess.Popen([sys.executable, "-m", "dvc", "repro"], cwd=root, env=env, text=True,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         try:
-            stages, total = stage_times(lines(proc), time.perf_counter)
+            stages, total, startup = stage_times(lines(proc), time.perf_counter)
         finally:
             rc = proc.wait()
             if log:
@@ -132,6 +137,7 @@ def run(args: argparse.Namespace) -> dict:
         "order": [name for name, _ in stages],
         "groups": group_times(stages),
         "total_s": total,
+        "startup_s": startup,
         "cpu_count": os.cpu_count(),
         "kept": str(root) if keep else None,
     }
@@ -145,5 +151,6 @@ def describe(r: dict) -> str:
     for name in r["order"]:
         s = r["stages"][name]
         rows.append(f"  {name:<{width}}  {s:8.1f}  {100 * s / total:5.1f}%")
+    rows.append(f"  {'(DVC start-up)':<{width}}  {r.get('startup_s', 0.0):8.1f}  {100 * r.get('startup_s', 0.0) / total:5.1f}%")
     rows.append("  by group: " + ", ".join(f"{k} {v:.1f} s" for k, v in r["groups"].items()))
     return "\n".join(rows)
