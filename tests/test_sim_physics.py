@@ -109,8 +109,9 @@ def test_every_class_is_cuttable_with_its_gains(params, env, name):
 @pytest.mark.slow
 def test_a_constant_push_fails_on_a_stiff_class_and_sawing_cuts_it():
     """The push baseline's trial 0 of eggplant (the MPC's object and seed): no constant push
-    of 12 N (below the wrist's torque limit) or 20 N (above it) gets through in 60 s, while the
-    tracking controller with sawing at the class gains cuts the same object."""
+    of 12 N (below the wrist's torque limit) or 20 N (above it) gets through in 60 s (12 N
+    stalls and the baseline ends it after ``mpc.push.stall_s``; 20 N saturates the wrist),
+    while the tracking controller with sawing at the class gains cuts the same object."""
     from pipeline.evaluation.closed_loop import TrialRunner, plan_trials
 
     params = load_params(PROJECT_ROOT, profiles=["test"], overrides=["mpc.timeout_s=60.0"])
@@ -122,7 +123,7 @@ def test_a_constant_push_fails_on_a_stiff_class_and_sawing_cuts_it():
             outcomes[force] = runner.run(spec).outcome
         finally:
             runner.close()
-    assert outcomes[12.0] == "timeout"  # stalls: the resistance exceeds 12 N
+    assert outcomes[12.0] == "stalled"  # the resistance exceeds 12 N: the knife stops descending
     assert outcomes[20.0] == "torque_limit"  # the arm saturates and the protective stop ends it
     cls = params.classes["eggplant"]
     meta = run_tracking_trial(params, "eggplant", cls.gains.cls, spec.size, spec.seed, saw=True, timeout_s=60.0).meta
