@@ -12,8 +12,8 @@ from pipeline.config import PROJECT_ROOT, load_params
 from pipeline.mpc.cost import cutting_cost
 from pipeline.data.normalize import Normalizer
 from pipeline.evaluation.closed_loop import (
-    METRIC_KEYS, TRAJECTORY_COLUMNS, TrialResult, plan_trials, realized_cost, run_closed_loop,
-    run_mpc_stage, saw_amplitude_mm, summarize, write_trajectories,
+    METRIC_KEYS, TRAJECTORY_COLUMNS, ClosedLoopJob, TrialResult, plan_trials, realized_cost, run_closed_loop,
+    run_closed_loop_jobs, run_mpc_stage, saw_amplitude_mm, summarize, trial_table, write_trajectories,
 )
 from pipeline.models.io import save_model
 from pipeline.models.lstm import LSTMDynamics
@@ -128,6 +128,26 @@ def test_results_do_not_depend_on_the_number_of_workers(params, tmp_path):
     # the trial starts sim.start_clearance above the object: p_z is the height above the board
     assert r.p_z[0] > params.sim.start_clearance
     assert np.all(np.abs(r.f_r_y) <= params.mpc.sampling.fy[1] + 1e-9)
+
+
+def test_jobs_in_one_pool_give_each_job_its_own_run(params, tmp_path):
+    """The mpc stage's seeds and the push stage's forces share one pool of workers: each job's
+    trials are those of its own run in one process, whatever ran before them in a worker."""
+    model_dir, stats = _model_files(tmp_path, params)
+    short = dataclasses.replace(params, mpc=dataclasses.replace(params.mpc, timeout_s=0.6))
+    jobs = {"mpc": ClosedLoopJob("mpc", model_dir), "push": ClosedLoopJob("push", push_force=8.0),
+            "mpc again": ClosedLoopJob("mpc", model_dir)}
+    together = run_closed_loop_jobs(short, jobs, classes=["cake", "banana"], trials_per_class=1, workers=2,
+                                    stats_path=stats)
+    assert list(together) == list(jobs)
+    for key, job in jobs.items():
+        alone = run_closed_loop(short, job.controller, job.model_dir, classes=["cake", "banana"], trials_per_class=1,
+                                workers=1, stats_path=stats, push_force=job.push_force)
+        assert trial_table(together[key]) == trial_table(alone), key
+        for a, b in zip(together[key], alone):
+            np.testing.assert_array_equal(a.p_z, b.p_z)
+            np.testing.assert_array_equal(a.f_r_y, b.f_r_y)
+    assert {r.controller for r in together["push"]} == {"push"} and together["mpc"][0].n_decisions > 0
 
 
 def test_tracking_baseline_runs_the_same_trials(params):

@@ -250,9 +250,11 @@ class TrialRunner:
 
     def __init__(self, params: Params, controller: str, model_dir: Optional[Path],
                  stats_path: Optional[Path] = None, push_force: Optional[float] = None,
-                 model: Optional[torch.nn.Module] = None) -> None:
+                 model: Optional[torch.nn.Module] = None, env: Any = None) -> None:
         """``model``: the MPC's model prepared by another runner of the same arguments (a
-        worker gets the main process's, so the identified law's velocity lag is fitted once)."""
+        worker gets the main process's, so the identified law's velocity lag is fitted once);
+        ``env``: a :class:`~pipeline.sim.env.CuttingEnv` shared with other runners (every trial
+        resets it; :meth:`close` leaves it open), else one of its own, made on first use."""
         if controller not in CONTROLLERS:
             raise ValueError(f"controller: '{controller}' is not one of {', '.join(CONTROLLERS)}")
         if controller == "push" and push_force is None:
@@ -271,7 +273,8 @@ class TrialRunner:
             self.model = _identified_law(params, self.normalizer, stats_path)
         if controller == "damping_law":
             self.predictor = damping_law_predictor(params, self.normalizer)
-        self._env = None
+        self._env = env
+        self._owns_env = env is None
 
     @property
     def env(self):
@@ -282,9 +285,9 @@ class TrialRunner:
         return self._env
 
     def close(self) -> None:
-        if self._env is not None:
+        if self._env is not None and self._owns_env:
             self._env.close()
-            self._env = None
+        self._env = None
 
     def run(self, spec: TrialSpec) -> TrialResult:
         wall = time.perf_counter()
@@ -390,17 +393,94 @@ class TrialRunner:
 
 
 # --------------------------------------------------------------------------- workers
-_WORKER: Dict[str, TrialRunner] = {}
+@dataclass(frozen=True)
+class ClosedLoopJob:
+    """One controller's run of the trials: ``controller`` (:data:`CONTROLLERS`), its
+    ``model_dir`` (``mpc``: ``models/<name>/seed<s>``) and ``push_force`` (``push``, N)."""
+
+    controller: str
+    model_dir: Optional[Path] = None
+    push_force: Optional[float] = None
+
+    def runner(self, params: Params, stats_path: Optional[Path], model: Optional[torch.nn.Module] = None,
+               env: Any = None) -> TrialRunner:
+        return TrialRunner(params, self.controller, self.model_dir, stats_path, self.push_force, model, env)
 
 
-def _init_worker(params: Params, controller: str, model_dir: Optional[Path], stats_path: Optional[Path],
-                 push_force: Optional[float] = None, model: Optional[torch.nn.Module] = None) -> None:
+_WORKER: Dict[str, Any] = {}
+
+
+def _init_worker(params: Params, jobs: Dict[Any, ClosedLoopJob], stats_path: Optional[Path],
+                 models: Dict[Any, Optional[torch.nn.Module]]) -> None:
     torch.set_num_threads(1)  # each worker one core; results identical to a 1-worker run
-    _WORKER["runner"] = TrialRunner(params, controller, model_dir, stats_path, push_force, model)
+    _WORKER.update(params=params, jobs=jobs, stats_path=stats_path, models=models, runners={}, env=None)
 
 
-def _run_in_worker(spec: TrialSpec) -> TrialResult:
-    return _WORKER["runner"].run(spec)
+def _run_in_worker(item: tuple) -> tuple:
+    """``(job key, spec)`` -> ``(job key, result)``: the job's runner, made on its first trial
+    in this worker, runs in the worker's one env."""
+    key, spec = item
+    w = _WORKER
+    runner = w["runners"].get(key)
+    if runner is None:
+        if w["env"] is None:
+            from pipeline.sim.env import CuttingEnv
+
+            w["env"] = CuttingEnv(w["params"].sim, gui=False)
+        runner = w["runners"][key] = w["jobs"][key].runner(w["params"], w["stats_path"], w["models"][key], w["env"])
+    return key, runner.run(spec)
+
+
+def run_closed_loop_jobs(
+    params: Params,
+    jobs: Dict[Any, ClosedLoopJob],
+    classes: list[str] | None = None,
+    trials_per_class: int | None = None,
+    workers: int | None = None,
+    stats_path: Path | None = None,
+    progress: bool = False,
+) -> Dict[Any, List[TrialResult]]:
+    """The trials of :func:`plan_trials` for every job (e.g. one per model seed, or per push
+    force): ``{key: results in plan order}``, the same as one :func:`run_closed_loop` per job.
+
+    One pool of ``workers`` processes (default ``mpc.workers``; spawn, each with its own
+    pybullet DIRECT client and one torch thread) serves all the jobs, so a stage pays its
+    workers' start-up (importing torch and the pipeline, loading the scene) once rather
+    than per job, and the last trials of one job overlap the first of the next.  Each trial
+    depends only on its job and its spec (the env is reset, the planner seeded from the
+    spec), so the results do not depend on ``workers``.  ``progress``: a tqdm bar over all
+    the trials on stderr and one line per finished trial.
+    """
+    specs = plan_trials(params, classes, trials_per_class)
+    controllers = ", ".join(dict.fromkeys(job.controller for job in jobs.values()))
+    bar = tqdm(total=len(specs) * len(jobs), desc=f"closed loop {controllers}", unit="trial", file=sys.stderr,
+               disable=not progress)
+    n_workers = max(1, min(params.mpc.workers if workers is None else int(workers), len(specs) * len(jobs)))
+    out: Dict[Any, List[TrialResult]] = {key: [] for key in jobs}
+    try:
+        if n_workers == 1:
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)  # the same arithmetic as in a worker
+            try:
+                for key, job in jobs.items():
+                    runner = job.runner(params, stats_path)
+                    try:
+                        out[key] = [_report(runner.run(s), bar) for s in specs]
+                    finally:
+                        runner.close()
+            finally:
+                torch.set_num_threads(threads)
+            return out
+        # fail on bad input before spawning; the workers get each job's model (loaded, or fitted, once)
+        models = {key: job.runner(params, stats_path).model for key, job in jobs.items()}
+        items = [(key, spec) for key in jobs for spec in specs]
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(n_workers, initializer=_init_worker, initargs=(params, jobs, stats_path, models)) as pool:
+            for key, r in pool.imap(_run_in_worker, items, chunksize=1):
+                out[key].append(_report(r, bar))
+        return out
+    finally:
+        bar.close()
 
 
 def run_closed_loop(
@@ -414,38 +494,16 @@ def run_closed_loop(
     progress: bool = False,
     push_force: float | None = None,
 ) -> list[TrialResult]:
-    """Run the closed-loop trials of ``controller`` (``mpc`` | ``tracking`` | ``oracle``).
+    """Run the closed-loop trials of ``controller`` (``mpc`` | ``tracking`` | ``oracle`` | ...):
+    :func:`run_closed_loop_jobs` with one job.
 
     ``model_dir`` (``models/<name>``) and ``stats_path`` (default
-    ``data/blocks/stats.json``) are needed by ``mpc``.  ``workers`` processes (default
-    ``mpc.workers``; spawn, each with its own pybullet DIRECT client and one torch thread)
-    run independent trials; the results, in :func:`plan_trials` order, do not depend on it.
-    ``progress`` shows a tqdm bar over the trials on stderr (and one line per finished trial);
-    ``push_force`` (N) is the constant f_r.z of the ``push`` controller.
+    ``data/blocks/stats.json``) are needed by ``mpc``; the results, in :func:`plan_trials`
+    order, do not depend on ``workers``; ``push_force`` (N) is the constant f_r.z of the
+    ``push`` controller.
     """
-    specs = plan_trials(params, classes, trials_per_class)
-    bar = tqdm(total=len(specs), desc=f"closed loop {controller}", unit="trial", file=sys.stderr,
-               disable=not progress)
-    n_workers = max(1, min(params.mpc.workers if workers is None else int(workers), len(specs)))
-    if n_workers == 1:
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)  # the same arithmetic as in a worker
-        runner = TrialRunner(params, controller, model_dir, stats_path, push_force)
-        try:
-            return [_report(runner.run(s), bar) for s in specs]
-        finally:
-            bar.close()
-            runner.close()
-            torch.set_num_threads(threads)
-    # fail on bad input before spawning; the workers get its model (loaded, or fitted, once)
-    model = TrialRunner(params, controller, model_dir, stats_path, push_force).model
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(n_workers, initializer=_init_worker,
-                  initargs=(params, controller, model_dir, stats_path, push_force, model)) as pool:
-        try:
-            return [_report(r, bar) for r in pool.imap(_run_in_worker, specs, chunksize=1)]
-        finally:
-            bar.close()
+    job = ClosedLoopJob(controller, Path(model_dir) if model_dir is not None else None, push_force)
+    return run_closed_loop_jobs(params, {None: job}, classes, trials_per_class, workers, stats_path, progress)[None]
 
 
 def _report(r: TrialResult, bar: tqdm) -> TrialResult:
@@ -590,7 +648,8 @@ def run_mpc_stage(params: Params, name: str, controller: str = "mpc", root: Path
         if not model_dir.exists():
             raise FileNotFoundError(f"{model_dir}: no trained model '{name}' (run the train stage)")
         dirs = model_seed_dirs(params, model_dir)
-        runs = {s: run_closed_loop(params, controller, d, stats_path=stats, progress=True) for s, d in dirs.items()}
+        runs = run_closed_loop_jobs(params, {s: ClosedLoopJob(controller, d) for s, d in dirs.items()},
+                                    stats_path=stats, progress=True)
         metrics = summarize_seeds({s: summarize(r) for s, r in runs.items()})
     else:
         runs = {None: run_closed_loop(params, controller, None, stats_path=stats, progress=True)}
@@ -644,7 +703,8 @@ def run_push_stage(params: Params, root: Path | str = ".") -> dict:
     MPC's trials (:func:`plan_trials`); writes ``metrics/mpc/push.json`` and
     ``plots/mpc/push/trials.json`` (every trial's outcome, per force)."""
     root = Path(root)
-    by_force = {f: run_closed_loop(params, "push", None, progress=True, push_force=f) for f in push_forces(params)}
+    by_force = run_closed_loop_jobs(params, {f: ClosedLoopJob("push", push_force=f) for f in push_forces(params)},
+                                    progress=True)
     metrics = summarize_push(by_force)
     atomic_write_json(root / "metrics" / "mpc" / "push.json", metrics)
     trials = {force_key(f): trial_table(rs) for f, rs in by_force.items()}
