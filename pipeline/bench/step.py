@@ -68,18 +68,22 @@ def _batch(E: int, B: int, L: int, H: int, M: int, seed: int) -> tuple:
     return torch.randn(E, B, L, M, 9, generator=g), torch.randn(E, B, H, M, 9, generator=g)
 
 
+def _timer(call: Callable[[], Any], reps: int) -> Callable[[], float]:
+    """A timed run of ``reps`` calls of ``call`` -> seconds per call."""
+    def timed() -> float:
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            call()
+        return (time.perf_counter() - t0) / reps
+    return timed
+
+
 def _stepper(ens: SeedEnsemble, history: torch.Tensor, future: torch.Tensor, steps: int) -> Callable[[], float]:
     """A timed run of ``steps`` training steps -> seconds per step (after a warm-up: the
     allocator's caches, the C++ build's first call)."""
     for _ in range(3):
         ens.backward_losses(history, future)
-
-    def timed() -> float:
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            ens.backward_losses(history, future)
-        return (time.perf_counter() - t0) / steps
-    return timed
+    return _timer(lambda: ens.backward_losses(history, future), steps)
 
 
 def fastest(cases: Dict[Any, Callable[[], float]], repeats: int) -> Dict[Any, float]:
@@ -128,13 +132,7 @@ def gemm_case(m: int, k: int, n: int, seconds: float = 0.2) -> Callable[[], floa
     t0 = time.perf_counter()
     torch.bmm(a, b)
     reps = max(10, int(seconds / max(time.perf_counter() - t0, 1e-7)))
-
-    def timed() -> float:
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            torch.bmm(a, b)
-        return (time.perf_counter() - t0) / reps
-    return timed
+    return _timer(lambda: torch.bmm(a, b), reps)
 
 
 def _line(xs: Sequence[float], ys: Sequence[float]) -> tuple:
