@@ -37,8 +37,9 @@ def test_repro_bench_on_the_test_profile(tmp_path):
     assert r["order"][0].startswith("collect@") and "report" in r["order"]
     n_classes = len(load_params(PROJECT_ROOT, profiles=["test"]).classes)
     assert len([s for s in r["order"] if s.startswith("collect@")]) == n_classes
-    # the stages and DVC's start-up before the first one make the run (start-up ~1 s idle)
-    assert abs(sum(r["stages"].values()) + r["startup_s"] - r["total_s"]) < 1e-6 and 0 < r["startup_s"] < 10
+    # DVC's own start-up before the first stage is apart (~1 s idle; that they add up to the
+    # run is test_stage_times_from_dvc_output's)
+    assert 0 < r["startup_s"] < 10
     assert all(s > 0 for s in r["stages"].values())
     assert "report" in repro.describe(r)
     assert (tmp_path / "copy" / "reports" / "report.md").exists()

@@ -151,6 +151,6 @@ def describe(r: dict) -> str:
     for name in r["order"]:
         s = r["stages"][name]
         rows.append(f"  {name:<{width}}  {s:8.1f}  {100 * s / total:5.1f}%")
-    rows.append(f"  {'(DVC start-up)':<{width}}  {r.get('startup_s', 0.0):8.1f}  {100 * r.get('startup_s', 0.0) / total:5.1f}%")
+    rows.append(f"  {'(DVC start-up)':<{width}}  {r['startup_s']:8.1f}  {100 * r['startup_s'] / total:5.1f}%")
     rows.append("  by group: " + ", ".join(f"{k} {v:.1f} s" for k, v in r["groups"].items()))
     return "\n".join(rows)
