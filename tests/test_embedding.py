@@ -5,7 +5,8 @@ import pytest
 
 from pipeline.config import PROJECT_ROOT, load_params
 from pipeline.data.datasets import SplitData
-from pipeline.evaluation.embedding import D1, D2, EmbeddingError, embed_d1_d2, select_trials, sequences
+from pipeline.evaluation.embedding import (D1, D2, EmbeddingError, embed_d1_d2, select_trials, sequences, tsne_2d,
+                                          tsne_pair)
 
 
 @pytest.fixture(scope="module")
@@ -80,3 +81,18 @@ def test_one_training_class_falls_back_to_all_splits(cfg, tmp_path):
     assert embed_d1_d2(train, cfg, seed=0, plot_path=tmp_path / "e2.png", others=[test]) == m
     with pytest.raises(EmbeddingError, match="two classes"):
         embed_d1_d2(train, cfg, seed=0, plot_path=tmp_path / "f.png")
+
+
+def test_tsne_pair_gives_each_embedding_as_alone_on_one_thread():
+    """The two t-SNEs run in threads: each must be the same bits as tsne_2d run alone
+    (one thread each), and each reports when it is done."""
+    rng = np.random.default_rng(3)
+    xs = {"d1": rng.normal(size=(120, 12)), "d2": rng.normal(size=(120, 18))}
+    done = []
+    pair = tsne_pair(xs, perplexity=10.0, n_iter=250, seed=0, on_done=lambda: done.append(1))
+    assert list(pair) == ["d1", "d2"] and len(done) == 2
+    for key, x in xs.items():
+        alone = tsne_2d(x, 10.0, 250, 0)
+        assert pair[key].shape == (120, 2)
+        assert np.array_equal(pair[key], alone), key
+    assert not np.array_equal(pair["d1"], pair["d2"])

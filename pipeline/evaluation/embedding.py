@@ -13,12 +13,14 @@ a number, not only a figure.
 
 from __future__ import annotations
 
+import concurrent.futures
 import logging
+import os
 import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Dict, List, Sequence
+from typing import Callable, Dict, List, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -91,6 +93,29 @@ def tsne_2d(x: np.ndarray, perplexity: float, n_iter: int, seed: int) -> np.ndar
         return tsne.fit_transform(x)
 
 
+def tsne_pair(xs: Dict[str, np.ndarray], perplexity: float, n_iter: int, seed: int,
+              on_done: Callable[[], None] = lambda: None) -> Dict[str, np.ndarray]:
+    """:func:`tsne_2d` of each of ``xs`` (D1 and D2), in one thread each.
+
+    Why threads: sklearn's Barnes-Hut gradient runs without the GIL, so two t-SNEs take
+    little more than one on two cores (preprocess: ~13 s against ~22 s).  Each runs on one
+    OpenMP and one BLAS thread, as alone, so the points are the same bits for any number of
+    cores (``tests/test_embedding.py``)."""
+    from threadpoolctl import threadpool_limits
+
+    def one(x: np.ndarray) -> np.ndarray:
+        out = tsne_2d(x, perplexity, n_iter, seed)
+        on_done()
+        return out
+
+    # BLAS's limit is the process's, OpenMP's each thread's own (tsne_2d sets it in the
+    # thread): set BLAS's here once, so no thread restores it while the other still runs
+    with threadpool_limits(limits=1, user_api="blas"), \
+            concurrent.futures.ThreadPoolExecutor(max(1, min(len(xs), os.cpu_count() or 1))) as pool:
+        futures = {k: pool.submit(one, x) for k, x in xs.items()}
+        return {k: f.result() for k, f in futures.items()}
+
+
 def silhouette(points: np.ndarray, labels: np.ndarray) -> float:
     from sklearn.metrics import silhouette_score
 
@@ -161,11 +186,8 @@ def embed_d1_d2(train, cfg: EmbeddingConfig, seed: int, plot_path: Path, others:
     labels = train.trial_class[owner]
     # sklearn's TSNE has no progress callback: a bar over the phases (stderr)
     with tqdm(total=3, desc="embedding", unit="phase", file=sys.stderr, leave=False) as bar:
-        emb = {}
-        for key, x in (("d1", x1), ("d2", x2)):
-            bar.set_postfix_str(f"t-SNE of {key.upper()}: {len(x)} points, {cfg.n_iter} iterations")
-            emb[key] = tsne_2d(x, cfg.perplexity, cfg.n_iter, seed)
-            bar.update()
+        bar.set_postfix_str(f"t-SNE of D1 and D2: {len(x1)} points, {cfg.n_iter} iterations")
+        emb = tsne_pair({"d1": x1, "d2": x2}, cfg.perplexity, cfg.n_iter, seed, on_done=lambda: bar.update())
         bar.set_postfix_str("silhouette, plot")
         scores = {k: silhouette(v, labels) for k, v in emb.items()}
         plot_embeddings(emb, labels, scores, Path(plot_path))
