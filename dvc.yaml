@@ -126,6 +126,39 @@ stages:
     metrics:
       - metrics/embedding.json
 
+  velocity_lag:              # the arm's velocity lag c of the identified damping law, fitted once on the train split
+    cmd: python stages/velocity_lag.py
+    deps:
+      - stages/velocity_lag.py
+      - pipeline/__init__.py
+      - pipeline/atomic.py
+      - pipeline/config.py
+      - pipeline/data/__init__.py
+      - pipeline/data/blocks.py
+      - pipeline/data/datasets.py
+      - pipeline/data/normalize.py
+      - pipeline/errors.py
+      - pipeline/models/__init__.py
+      - pipeline/models/base.py
+      - pipeline/models/csrc
+      - pipeline/models/damping_law.py
+      - pipeline/models/io.py
+      - pipeline/models/lstm.py
+      - pipeline/models/lstm_dl.py
+      - pipeline/models/native.py
+      - pipeline/models/registry.py
+      - pipeline/models/rnn.py
+      - pipeline/models/rollout.py
+      - data/blocks/stats.json
+      - data/blocks/train.npz
+    params:
+      - preprocess.history_blocks
+      - train.horizon        # the fit's windows: L + H blocks, H as in training
+      - train.num_threads
+      - sim.control_hz
+    metrics:
+      - metrics/velocity_lag.json
+
   train:
     foreach: ${models}
     do:
@@ -142,6 +175,7 @@ stages:
         - pipeline/errors.py
         - pipeline/models
         - data/blocks
+        - metrics/velocity_lag.json   # lstm_dl's prior (models.<name>.velocity_lag)
       params:
         - models.${key}
         - train.seeds            # every train key but train.workers and train.steps_per_batch (the results do not depend on them)
@@ -471,13 +505,13 @@ stages:
       - pipeline/sim/world.py
       - data/blocks
       - data/ranking
+      - metrics/velocity_lag.json
     params:
       - evaluate
       - mpc.cost
       - preprocess.history_blocks
       - preprocess.block_size
       - sim.control_hz
-      - train.horizon
     metrics:
       - metrics/evaluate/damping_law_identified.json
     plots:
@@ -747,7 +781,7 @@ stages:
       - pipeline/sim/sensor.py
       - pipeline/sim/world.py
       - data/blocks/stats.json
-      - data/blocks/train.npz
+      - metrics/velocity_lag.json
     params:
       - mpc
       - sim
@@ -755,7 +789,6 @@ stages:
       - preprocess.history_blocks
       - preprocess.block_size
       - train.num_threads
-      - train.horizon
     metrics:
       - metrics/mpc/damping_law_identified.json
     outs:

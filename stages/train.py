@@ -4,7 +4,8 @@
 
 Writes models/NAME/seed<s>/{model.pt,curve.csv} and plots/train/NAME/seed<s>/ (each seed's
 DVCLive directory: metrics.json and plots/metrics/*.tsv, read by dvc exp show / dvc plots).
-The seeds train in ``train.workers`` processes.
+The seeds train in ``train.workers`` processes. A variant with ``velocity_lag: true`` (lstm_dl)
+takes the lag of metrics/velocity_lag.json (the velocity_lag stage).
 """
 
 import sys
@@ -13,6 +14,7 @@ import torch
 
 from pipeline.config import load_params
 from pipeline.errors import ArgumentParser, cli
+from pipeline.models.lstm_dl import DEFAULT_VELOCITY_LAG, read_velocity_lag
 from pipeline.models.train import train_seeds
 
 
@@ -23,7 +25,9 @@ def main() -> None:
     name = parser.parse_args().name
     params = load_params()
     torch.set_num_threads(params.train.num_threads)
-    results = train_seeds(params, name, "data/blocks", f"models/{name}", f"plots/train/{name}")
+    cfg = params.models.get(name)  # an unknown name: train_seeds says so
+    lag = read_velocity_lag(DEFAULT_VELOCITY_LAG) if cfg is not None and cfg.velocity_lag else None  # the stage's
+    results = train_seeds(params, name, "data/blocks", f"models/{name}", f"plots/train/{name}", velocity_lag=lag)
     for seed, r in results.items():
         print(f"{name} seed {seed}: val_loss (H={params.train.horizon}) {r['val_loss']:.4f} "
               f"after {r['epochs']} epochs in {r['seconds']:.1f} s"

@@ -42,7 +42,7 @@ def _cases(good: Path, bad: Path) -> Dict[str, Tuple[List[str], Path, str]]:
         # a bad params.yaml: the line names the dotted key
         **{f"params-{s}": (_stage(s, *a), bad, BAD_KEY) for s, a in (
             ("collect", ["cake"]), ("preprocess", []), ("train", ["rnn"]), ("evaluate", ["rnn"]),
-            ("mpc", ["rnn"]), ("ranking", []), ("report", []))},
+            ("mpc", ["rnn"]), ("ranking", []), ("report", []), ("velocity_lag", []))},
         "params-sim": (_module("pipeline.sim", "trial", "--object", "cake", "--root", str(bad)), bad, BAD_KEY),
         "params-tune": (_module("pipeline.tune", "train", "--model", "rnn", "--root", str(bad)), bad, BAD_KEY),
         "params-bench": (_module("pipeline.bench", "sim", "--set", "sim.substeps=0"), good, BAD_KEY),
@@ -51,6 +51,11 @@ def _cases(good: Path, bad: Path) -> Dict[str, Tuple[List[str], Path, str]]:
                                "error: data/trials: trials directory not found (source: trials)"),
         "missing-train": (_stage("train", "rnn"), good,
                           "error: data/blocks/train.npz: missing (run the preprocess stage)"),
+        "missing-velocity_lag": (_stage("velocity_lag"), good,
+                                 "error: data/blocks/train.npz: no blocks file (run the preprocess stage)"),
+        "missing-lag-train": (_stage("train", "lstm_dl"), good,
+                              "error: metrics/velocity_lag.json: no fitted velocity lag (run the velocity_lag stage: "
+                              "dvc repro velocity_lag)"),
         "missing-evaluate": (_stage("evaluate", "rnn"), good,
                              "error: data/blocks/stats.json: normalizer statistics not found (run the preprocess stage)"),
         "missing-mpc": (_stage("mpc", "rnn"), good, "error: models/rnn: no trained model 'rnn' (run the train stage)"),
@@ -67,6 +72,8 @@ def _cases(good: Path, bad: Path) -> Dict[str, Tuple[List[str], Path, str]]:
         "arg-preprocess": (_stage("preprocess", "--fast"), good, "error: preprocess.py: unrecognized arguments: --fast"),
         "arg-report": (_stage("report", "extra"), good, "error: report.py: unrecognized arguments: extra"),
         "arg-ranking": (_stage("ranking", "extra"), good, "error: ranking.py: unrecognized arguments: extra"),
+        "arg-velocity_lag": (_stage("velocity_lag", "extra"), good,
+                             "error: velocity_lag.py: unrecognized arguments: extra"),
         "arg-sim": (_module("pipeline.sim", "trial", "--object", "durian", "--root", str(good)), good,
                     f"error: classes.durian: no such class (have {classes})"),
         "arg-tune": (_module("pipeline.tune", "train", "--model", "gru", "--root", str(good)), good,
@@ -93,11 +100,12 @@ def dirs(tmp_path_factory):
 
 
 CASE_NAMES = [
-    *(f"params-{s}" for s in ("collect", "preprocess", "train", "evaluate", "mpc", "ranking", "report", "sim", "tune",
-                                     "bench")),
-    *(f"missing-{s}" for s in ("preprocess", "train", "evaluate", "mpc", "recordings", "tune")),
-    *(f"arg-{s}" for s in ("collect", "train", "evaluate", "mpc", "preprocess", "report", "ranking", "sim", "tune", "bench",
-                           "recordings")),
+    *(f"params-{s}" for s in ("collect", "preprocess", "train", "evaluate", "mpc", "ranking", "report", "velocity_lag",
+                              "sim", "tune", "bench")),
+    *(f"missing-{s}" for s in ("preprocess", "train", "lag-train", "velocity_lag", "evaluate", "mpc", "recordings",
+                               "tune")),
+    *(f"arg-{s}" for s in ("collect", "train", "evaluate", "mpc", "preprocess", "report", "ranking", "velocity_lag",
+                           "sim", "tune", "bench", "recordings")),
 ]
 # run as real subprocesses too (the others run the same entry point in this process: faster)
 SUBPROCESS_CASES = ("params-train", "missing-mpc", "arg-collect", "arg-tune", "params-sim", "missing-recordings")

@@ -233,7 +233,8 @@ def test_damping_law_mpc_runs_the_same_trials_without_a_model(params, tmp_path):
 
 def test_identified_law_mpc_fits_its_lag_on_the_train_blocks(params, tmp_path):
     """The MPC with LSTM-DL's prior alone: no model file, no trial Ka; the velocity lag is
-    fitted on the train blocks beside the statistics, and without them it stops first."""
+    fitted on the train blocks beside the statistics (or given: the velocity_lag stage's), and
+    with neither it stops first."""
     from conftest import make_blocks_dir
 
     blocks = make_blocks_dir(tmp_path / "data")
@@ -248,7 +249,18 @@ def test_identified_law_mpc_fits_its_lag_on_the_train_blocks(params, tmp_path):
     spec = plan_trials(short, ["eggplant"], 1)[0]
     assert r.controller == "damping_law_identified" and r.seed == spec.seed and r.size == spec.size
     assert r.n_decisions == -(-len(r.t) // params.preprocess.block_size) and r.p_z[-1] < r.p_z[0]
+    # given the velocity_lag stage's number, the MPC needs no train blocks and runs the same trial
+    from pipeline.evaluation.closed_loop import ClosedLoopJob, run_closed_loop_jobs
+    from pipeline.models.lstm_dl import fit_split_velocity_lag
+
+    lag = fit_split_velocity_lag(blocks, params.preprocess.history_blocks, params.train.horizon,
+                                 1.0 / params.sim.control_hz)["velocity_lag"]
     (blocks / "train.npz").unlink()
+    (given,) = run_closed_loop_jobs(short, {None: ClosedLoopJob("damping_law_identified", velocity_lag=lag)},
+                                    classes=["eggplant"], trials_per_class=1, workers=1,
+                                    stats_path=blocks / "stats.json")[None]
+    np.testing.assert_array_equal(given.p_z, r.p_z)
+    np.testing.assert_array_equal(given.f_r_z, r.f_r_z)
     with pytest.raises(FileNotFoundError, match="train.npz: no training blocks"):
         run_closed_loop(short, "damping_law_identified", None, classes=["eggplant"], trials_per_class=1,
                         workers=1, stats_path=blocks / "stats.json")

@@ -87,3 +87,66 @@ def test_velocity_lag_only_for_lstm_dl():
     with pytest.raises(ParamsError, match="models.lstm.velocity_lag: only lstm_dl"):
         load_params(PROJECT_ROOT, profiles=["test"], overrides=["models.lstm.velocity_lag=true"])
     assert load_params(PROJECT_ROOT).models["lstm_dl"].velocity_lag is True
+
+
+def test_the_stage_fits_the_lag_once_as_every_consumer_would(tmp_path):
+    """The velocity_lag stage's record is the lag each consumer fitted on its own (the
+    evaluation's and the MPC's train windows), and a law given that lag predicts the same
+    bits as one that fits it; tau = -dt / ln c."""
+    from conftest import make_blocks_dir
+
+    from pipeline.data.datasets import BlockWindows
+    from pipeline.models.lstm_dl import fit_split_velocity_lag, identified_damping_law
+
+    blocks = make_blocks_dir(tmp_path)
+    record = fit_split_velocity_lag(blocks, L, H, DT)
+    windows = BlockWindows(blocks / "train.npz", L, H)
+    norm = Normalizer.load(blocks / "stats.json")
+    fitted = identified_damping_law(norm, DT, windows)
+    given = identified_damping_law(norm, DT, lag=record["velocity_lag"], block_size=windows.block_size)
+    assert record["velocity_lag"] == float(fitted.lag) and record["fit_windows"] == len(windows)
+    c = record["velocity_lag"]
+    assert record["time_constant_ms"] == pytest.approx(-DT / np.log(c) * 1000.0 if c > 0 else 0.0, abs=1e-3)
+    history, future, _ = windows.batch(torch.arange(len(windows)))
+    f_r = future[..., 6:9]
+    assert torch.equal(given.prior(history, f_r), fitted.prior(history, f_r))
+    with pytest.raises(ValueError, match="needs the velocity lag or the training windows"):
+        identified_damping_law(norm, DT)
+
+
+def test_a_bad_lag_file_is_named(tmp_path):
+    from pipeline.models.lstm_dl import read_velocity_lag, velocity_lag_record
+
+    path = tmp_path / "velocity_lag.json"
+    with pytest.raises(FileNotFoundError, match=r"velocity_lag.json: no fitted velocity lag \(run the velocity_lag stage"):
+        read_velocity_lag(path)
+    path.write_text('{"lag": 0.3}')
+    with pytest.raises(ValueError, match="velocity_lag.json: not a velocity-lag file"):
+        read_velocity_lag(path)
+    path.write_text('{"velocity_lag": 1.5}')
+    with pytest.raises(ValueError, match=r"velocity_lag.json: velocity_lag must be in \[0, 0.95\], got 1.5"):
+        read_velocity_lag(path)
+    import json
+
+    path.write_text(json.dumps(velocity_lag_record(0.2851, 0.005, 100)))
+    assert read_velocity_lag(path) == 0.2851
+    assert velocity_lag_record(0.2851, 0.005, 100)["time_constant_ms"] == 3.984  # the default run's c
+    assert velocity_lag_record(0.0, 0.005, 100)["time_constant_ms"] == 0.0
+
+
+def test_the_evaluation_given_the_stage_lag_writes_the_same_files(tmp_path):
+    from conftest import make_blocks_dir
+
+    from pipeline.evaluation.horizon import evaluate_variant
+    from pipeline.models.lstm_dl import fit_split_velocity_lag
+
+    params = load_params(PROJECT_ROOT, profiles=["test"])
+    blocks = make_blocks_dir(tmp_path)
+    lag = fit_split_velocity_lag(blocks, params.preprocess.history_blocks, params.train.horizon,
+                                 1.0 / params.sim.control_hz)["velocity_lag"]
+    outs = {}
+    for key, given in (("fitted", None), ("given", lag)):
+        m, c = tmp_path / f"{key}.json", tmp_path / f"{key}.csv"
+        evaluate_variant(params, "damping_law_identified", blocks, tmp_path / "models", m, c, velocity_lag=given)
+        outs[key] = (m.read_bytes(), c.read_bytes())
+    assert outs["given"] == outs["fitted"]

@@ -231,18 +231,22 @@ def damping_law_predictor(params: Params, normalizer):
     return predict
 
 
-def _identified_law(params: Params, normalizer, stats_path: Optional[Path]):
+def _identified_law(params: Params, normalizer, stats_path: Optional[Path], lag: Optional[float] = None):
     """LSTM-DL's prior alone (:func:`pipeline.models.lstm_dl.identified_damping_law`) as the
-    MPC's model: Ka identified at every decision from the history, the velocity lag fitted on
-    the training windows next to ``stats_path`` -- the same number the evaluation fits."""
+    MPC's model: Ka identified at every decision from the history, the velocity lag ``lag``
+    (the ``velocity_lag`` stage's) or, without it, fitted on the training windows next to
+    ``stats_path`` -- the same number that stage fits."""
     from pipeline.data.datasets import BlockWindows
     from pipeline.models.lstm_dl import identified_damping_law
 
+    dt = 1.0 / params.sim.control_hz
+    if lag is not None:
+        return identified_damping_law(normalizer, dt, lag=lag, block_size=params.preprocess.block_size)
     train = (Path(stats_path) if stats_path is not None else DEFAULT_STATS).parent / "train.npz"
     if not train.exists():
         raise FileNotFoundError(f"{train}: no training blocks to fit the velocity lag on (run the preprocess stage)")
     windows = BlockWindows(train, params.preprocess.history_blocks, params.train.horizon)
-    return identified_damping_law(normalizer, 1.0 / params.sim.control_hz, windows)
+    return identified_damping_law(normalizer, dt, windows)
 
 
 class TrialRunner:
@@ -250,9 +254,11 @@ class TrialRunner:
 
     def __init__(self, params: Params, controller: str, model_dir: Optional[Path],
                  stats_path: Optional[Path] = None, push_force: Optional[float] = None,
-                 model: Optional[torch.nn.Module] = None, env: Any = None) -> None:
+                 model: Optional[torch.nn.Module] = None, env: Any = None,
+                 velocity_lag: Optional[float] = None) -> None:
         """``model``: the MPC's model prepared by another runner of the same arguments (a
         worker gets the main process's, so the identified law's velocity lag is fitted once);
+        ``velocity_lag``: that law's lag (None: fitted on the training split);
         ``env``: a :class:`~pipeline.sim.env.CuttingEnv` shared with other runners (every trial
         resets it; :meth:`close` leaves it open), else one of its own, made on first use."""
         if controller not in CONTROLLERS:
@@ -270,7 +276,7 @@ class TrialRunner:
         elif controller == "mpc":
             self.model = _load_learned_model(params, model_dir)
         elif controller == "damping_law_identified":
-            self.model = _identified_law(params, self.normalizer, stats_path)
+            self.model = _identified_law(params, self.normalizer, stats_path, velocity_lag)
         if controller == "damping_law":
             self.predictor = damping_law_predictor(params, self.normalizer)
         self._env = env
@@ -396,15 +402,18 @@ class TrialRunner:
 @dataclass(frozen=True)
 class ClosedLoopJob:
     """One controller's run of the trials: ``controller`` (:data:`CONTROLLERS`), its
-    ``model_dir`` (``mpc``: ``models/<name>/seed<s>``) and ``push_force`` (``push``, N)."""
+    ``model_dir`` (``mpc``: ``models/<name>/seed<s>``), ``push_force`` (``push``, N) and
+    ``velocity_lag`` (``damping_law_identified``: the law's lag; None fits it)."""
 
     controller: str
     model_dir: Optional[Path] = None
     push_force: Optional[float] = None
+    velocity_lag: Optional[float] = None
 
     def runner(self, params: Params, stats_path: Optional[Path], model: Optional[torch.nn.Module] = None,
                env: Any = None) -> TrialRunner:
-        return TrialRunner(params, self.controller, self.model_dir, stats_path, self.push_force, model, env)
+        return TrialRunner(params, self.controller, self.model_dir, stats_path, self.push_force, model, env,
+                           self.velocity_lag)
 
 
 _WORKER: Dict[str, Any] = {}
@@ -652,7 +661,13 @@ def run_mpc_stage(params: Params, name: str, controller: str = "mpc", root: Path
                                     stats_path=stats, progress=True)
         metrics = summarize_seeds({s: summarize(r) for s, r in runs.items()})
     else:
-        runs = {None: run_closed_loop(params, controller, None, stats_path=stats, progress=True)}
+        lag = None
+        if controller == "damping_law_identified":  # the velocity_lag stage's, not fitted again here
+            from pipeline.models.lstm_dl import DEFAULT_VELOCITY_LAG, read_velocity_lag
+
+            lag = read_velocity_lag(root / DEFAULT_VELOCITY_LAG)
+        runs = run_closed_loop_jobs(params, {None: ClosedLoopJob(controller, velocity_lag=lag)}, stats_path=stats,
+                                    progress=True)
         metrics = summarize(runs[None])
     out = root / "metrics" / "mpc" / f"{name}.json"
     atomic_write_json(out, metrics)

@@ -132,12 +132,13 @@ def lagged_damping_law_predictor(normalizer: Normalizer, dt: float) -> Predictor
     return predict
 
 
-def identified_damping_law_predictor(normalizer: Normalizer, dt: float, train_windows: BlockWindows) -> Predictor:
+def identified_damping_law_predictor(normalizer: Normalizer, dt: float, train_windows: Optional[BlockWindows],
+                                     lag: Optional[float] = None, block_size: Optional[int] = None) -> Predictor:
     """The damping law with Ka identified per window from its history and the arm's velocity
-    lag fitted on ``train_windows`` (:func:`pipeline.models.lstm_dl.identified_damping_law`):
+    lag ``lag``, or fitted on ``train_windows`` (:func:`pipeline.models.lstm_dl.identified_damping_law`):
     LSTM-DL's prior alone, i.e. its untrained model.  The physics a learned residual has to
     improve on; it needs no trial Ka (the recordings' commanded Ka is not what the arm does)."""
-    return model_predictor(identified_damping_law(normalizer, dt, train_windows))
+    return model_predictor(identified_damping_law(normalizer, dt, train_windows, lag, block_size))
 
 
 # --------------------------------------------------------------------------- split files
@@ -426,13 +427,16 @@ def evaluate_variant(
     out_metrics: Path | str,
     out_plot: Path | str,
     ranking_states: Path | str | None = None,
+    velocity_lag: Optional[float] = None,
 ) -> dict:
     """Evaluate model variant ``name`` (every seed of ``train.seeds``) or a baseline
     (``const_velocity``, ``damping_law``): the per-block validation MSE curve to
     ``evaluate.max_horizon`` (all windows and per regime), the test MSE at
     ``evaluate.test_horizon`` (seen / unseen / total; per regime, role, h1 / hH, all axes and
     Z) and, with ``ranking_states`` (``data/ranking/states.npz``), the ranking Spearman.
-    Writes the metrics JSON and the MSE-vs-horizon CSV; returns the metrics dict."""
+    ``velocity_lag``: the identified law's lag (the ``velocity_lag`` stage's); None fits it on
+    the training split.  Writes the metrics JSON and the MSE-vs-horizon CSV; returns the
+    metrics dict."""
     blocks_dir, models_dir = Path(blocks_dir), Path(models_dir)
     ev = params.evaluate
     history = params.preprocess.history_blocks
@@ -474,8 +478,10 @@ def evaluate_variant(
     elif name == "damping_law_lagged":
         predictors = {-1: lagged_damping_law_predictor(normalizer, step_s)}
     elif name == "damping_law_identified":
-        train_windows = _windows(blocks_dir / "train.npz", history, params.train.horizon)
-        predictors = {-1: identified_damping_law_predictor(normalizer, step_s, train_windows)}
+        train_windows = None if velocity_lag is not None else _windows(blocks_dir / "train.npz", history,
+                                                                         params.train.horizon)
+        predictors = {-1: identified_damping_law_predictor(normalizer, step_s, train_windows, velocity_lag,
+                                                           block_size)}
     else:
         predictors = {}
         for seed, d in _seed_dirs(params, name, models_dir).items():

@@ -29,7 +29,10 @@ model (:meth:`set_normalizer` and :meth:`set_lag`, called by training), saved wi
 
 from __future__ import annotations
 
-from typing import Sequence
+import json
+import math
+from pathlib import Path
+from typing import Dict, Optional, Sequence
 
 import torch
 from torch import nn
@@ -43,6 +46,7 @@ from pipeline.models.lstm import LSTMDynamics
 _DP, _FS, _FR = FEATURES["dp"], FEATURES["f_s"], FEATURES["f_r"]
 KA_RANGE = (1.0e-5, 1.0)  # m/(N s): the identified gain is clipped to this (a flat history says little)
 LAG_FIT_WINDOWS = 20000  # at most this many training windows (evenly spaced) fit the one-number lag
+DEFAULT_VELOCITY_LAG = Path("metrics/velocity_lag.json")  # the velocity_lag stage's output, read by train, evaluate, mpc
 LAG_MAX = 0.95  # c = exp(-dt / tau): tau <= 20 dt (0.1 s at 200 Hz); beyond, the knife would barely follow its command
 
 
@@ -168,12 +172,51 @@ class DampingResidualLSTM(LSTMDynamics):
         return ((dp - self.feature_mean[_DP]) / self.feature_std[_DP]).to(history.dtype)
 
 
-def identified_damping_law(normalizer: Normalizer, dt: float, train_windows: BlockWindows) -> DampingResidualLSTM:
+def identified_damping_law(normalizer: Normalizer, dt: float, train_windows: Optional[BlockWindows] = None,
+                           lag: Optional[float] = None, block_size: Optional[int] = None) -> DampingResidualLSTM:
     """LSTM-DL's prior alone, as a model: the damping law with Ka identified per window from
-    its history and the arm's velocity lag fitted on ``train_windows`` (its residual is zero:
-    an untrained ``lstm_dl``), in eval mode.  The physics-only predictor of the evaluation and
-    the MPC (``damping_law_identified``)."""
-    model = DampingResidualLSTM(block_size=train_windows.block_size)
+    its history and the arm's velocity lag ``lag`` (the ``velocity_lag`` stage's), or, without
+    it, fitted on ``train_windows`` (its residual is zero: an untrained ``lstm_dl``), in eval
+    mode.  The physics-only predictor of the evaluation and the MPC
+    (``damping_law_identified``).  ``block_size`` defaults to ``train_windows``'."""
+    if lag is None and train_windows is None:
+        raise ValueError("identified_damping_law: needs the velocity lag or the training windows to fit it on")
+    model = DampingResidualLSTM(block_size=block_size or train_windows.block_size)
     model.set_normalizer(normalizer, dt)
-    fit_lag_on_windows([model], train_windows)
+    if lag is None:
+        fit_lag_on_windows([model], train_windows)
+    else:
+        model.set_lag(lag)
     return model.eval()
+
+
+def velocity_lag_record(lag: float, dt: float, windows: int) -> Dict[str, float]:
+    """The ``velocity_lag`` stage's metrics: ``velocity_lag`` (c), ``time_constant_ms``
+    (``tau = -dt / ln c``; 0 for c = 0) and the number of training windows it was fitted on."""
+    tau = -dt / math.log(lag) * 1000.0 if lag > 0.0 else 0.0
+    return {"velocity_lag": float(lag), "time_constant_ms": round(tau, 3), "fit_windows": int(windows)}
+
+
+def fit_split_velocity_lag(blocks_dir: Path | str, history: int, horizon: int, dt: float) -> Dict[str, float]:
+    """The data set's velocity lag: :func:`fit_lag_on_windows` on the training split of
+    ``blocks_dir`` (windows of ``history`` + ``horizon`` blocks), as :func:`velocity_lag_record`."""
+    blocks_dir = Path(blocks_dir)
+    windows = BlockWindows(blocks_dir / "train.npz", history, horizon)
+    if len(windows) == 0:
+        raise ValueError(f"{blocks_dir / 'train.npz'}: no window of {history} + {horizon} blocks to fit the velocity lag on")
+    model = identified_damping_law(Normalizer.load(blocks_dir / "stats.json"), dt, windows)
+    return velocity_lag_record(float(model.lag), dt, min(len(windows), LAG_FIT_WINDOWS))
+
+
+def read_velocity_lag(path: Path | str) -> float:
+    """``velocity_lag`` of the ``velocity_lag`` stage's file, checked; the error names the file."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no fitted velocity lag (run the velocity_lag stage: dvc repro velocity_lag)")
+    try:
+        lag = float(json.loads(path.read_text())["velocity_lag"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: not a velocity-lag file ({type(exc).__name__}: {exc})") from exc
+    if not 0.0 <= lag <= LAG_MAX:
+        raise ValueError(f"{path}: velocity_lag must be in [0, {LAG_MAX}], got {lag}")
+    return lag

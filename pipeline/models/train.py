@@ -280,14 +280,17 @@ def train_group(
     cache_dir: Path | str | None = None,
     progress: bool = False,
     position: int = 0,
+    velocity_lag: Optional[float] = None,
 ) -> Dict[int, Dict[str, Any]]:
     """Train variant ``name`` for the seeds of ``out_dirs`` at once, as one
     :class:`~pipeline.models.ensemble.SeedEnsemble` (each seed's model, batches, losses and
     chosen epoch its own; the same files as separate runs of each seed).
 
     Per seed ``s``: ``out_dirs[s]/model.pt`` and ``curve.csv``, its DVCLive directory into
-    ``live_dirs[s]`` (None: not kept).  The other arguments and the results (per seed) are
-    those of :func:`train_variant`.
+    ``live_dirs[s]`` (None: not kept).  ``velocity_lag``: the prior's lag of a variant with
+    ``velocity_lag: true`` (the ``velocity_lag`` stage's, fitted on the whole training split);
+    None fits it here on the variant's training windows.  The other arguments and the results
+    (per seed) are those of :func:`train_variant`.
     """
     blocks_dir = Path(blocks_dir)
     _check_inputs(params, name, blocks_dir)
@@ -308,6 +311,8 @@ def train_group(
 
     torch.set_num_threads(tc.num_threads)
     keys = "-".join(run_key(params, name, blocks_dir, s) for s in seeds)
+    if cfg.velocity_lag and velocity_lag is not None:  # a given lag is an input of the run too
+        keys += f"-lag{velocity_lag!r}"
     tag = "_".join(str(s) for s in seeds)
     ckpt_dir = Path(cache_dir or DEFAULT_CACHE) / name / f"seed{tag}-{hashlib.sha256(keys.encode()).hexdigest()[:16]}"
     if not resume and ckpt_dir.exists():
@@ -325,7 +330,11 @@ def train_group(
             if hasattr(model, "set_normalizer"):  # structured variants compute their prior in physical units
                 model.set_normalizer(Normalizer.load(blocks_dir / "stats.json"), 1.0 / params.sim.control_hz)
             members.append(model)
-        lag = fit_lag_on_windows(members, train_set) if cfg.velocity_lag else None
+        lag = None
+        if cfg.velocity_lag:
+            lag = velocity_lag if velocity_lag is not None else fit_lag_on_windows(members, train_set)
+            for m in members:
+                m.set_lag(lag)
         pl.seed_everything(seeds[0], workers=True, verbose=False)
         ensemble = SeedEnsemble(members)
         module = DynamicsModule(ensemble, curriculum.phases[0].lr, curriculum.phases[0].weight_decay, H, seeds)
@@ -386,9 +395,10 @@ def _train_group(job: Dict[str, Any]) -> Dict[int, Dict[str, Any]]:
 def train_seeds(
     params: Params, name: str, blocks_dir: Path | str, model_dir: Path | str, live_root: Path | str,
     workers: Optional[int] = None, cache_dir: Path | str | None = None, progress: bool = True,
+    velocity_lag: Optional[float] = None,
 ) -> Dict[int, Dict[str, Any]]:
     """Every seed of ``train.seeds`` into ``model_dir/seed<s>/``, its DVCLive directory into
-    ``live_root/seed<s>/`` (the DVC metrics and plots).
+    ``live_root/seed<s>/`` (the DVC metrics and plots); ``velocity_lag`` as in :func:`train_group`.
 
     The seeds are split over ``workers`` (default ``train.workers``) processes of
     ``train.num_threads`` threads each, seed ``i`` to worker ``i % workers``; a worker trains
@@ -406,7 +416,7 @@ def train_seeds(
     jobs = [dict(params=params, name=name, blocks_dir=blocks_dir,
                  out_dirs={s: Path(model_dir) / f"seed{s}" for s in seeds[w::workers]},
                  live_dirs={s: Path(live_root) / f"seed{s}" for s in seeds[w::workers]},
-                 progress=progress, position=w, cache_dir=cache_dir)
+                 progress=progress, position=w, cache_dir=cache_dir, velocity_lag=velocity_lag)
             for w in range(workers)]
     # worker 0 is this process (already imported: a spawned worker spends seconds importing
     # torch and Lightning while this one trains)
