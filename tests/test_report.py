@@ -66,6 +66,8 @@ def make_run(root: Path, rng: np.random.Generator, skip_eval=("lstm_c",), skip_m
                     lines.append(f"{c},{trial},{k * 0.05:.2f},{0.01 * np.sin(k / 3):.5f},{0.04 - 0.002 * k:.4f},1.0,5.0")
         _write(root / "plots" / "mpc" / name / "trajectories.csv", "\n".join(lines) + "\n")
     _write(root / "metrics" / "embedding.json", json.dumps({"d1_silhouette": -0.05, "d2_silhouette": 0.31, "trials": 6}))
+    _write(root / "metrics" / "velocity_lag.json",
+           json.dumps({"velocity_lag": 0.2851, "time_constant_ms": 3.984, "fit_windows": 20000}))
     import matplotlib.pyplot as plt
 
     fig = plt.figure(figsize=(1, 1))
@@ -107,6 +109,8 @@ def test_tables_carry_the_numbers_of_the_files(tmp_path, params):
     md = rp.write_report(params, tmp_path, "reports").read_text()
     labels = {n: m.label for n, m in params.models.items()}
 
+    assert ("The identified damping law's velocity lag (LSTM-DL's prior; metrics/velocity_lag.json): "
+            "c = 0.2851, tau = -dt / ln c = 3.984 ms, fitted on 20000 training windows.") in md
     t2 = find_table(md, "Model", "Seen (mm^2)")
     for name, m in truth["eval"].items():
         label = labels.get(name, rp.EVAL_BASELINE[1])
@@ -182,6 +186,10 @@ def test_bad_inputs_are_refused_naming_the_file(tmp_path, params):
     with pytest.raises(rp.ReportError, match="test horizon"):
         rp.write_report(params, tmp_path, "reports")
     (tmp_path / "metrics" / "evaluate" / "rnn.json").unlink()
+    (tmp_path / "metrics" / "velocity_lag.json").write_text(json.dumps({"velocity_lag": "0.3"}))
+    with pytest.raises(rp.ReportError, match="metrics/velocity_lag.json: needs numbers"):
+        rp.write_report(params, tmp_path, "reports")
+    (tmp_path / "metrics" / "velocity_lag.json").unlink()
     (tmp_path / "plots" / "mpc" / "lstm" / "trajectories.csv").write_text("class,t\ncake,0\n")
     with pytest.raises(rp.ReportError, match="trajectories.csv"):
         rp.write_report(params, tmp_path, "reports")

@@ -189,6 +189,7 @@ class RunFiles:
     identified_baseline: Optional[Variant] = None
     mpc_extra: List[Variant] = None  # type: ignore[assignment]  # damping-law MPC, oracle
     push: Optional[dict] = None  # metrics/mpc/push.json
+    velocity_lag: Optional[dict] = None  # metrics/velocity_lag.json (the velocity_lag stage)
     gifs: Dict[Tuple[str, str], Path] = field(default_factory=dict)  # (model, class) -> plots/mpc/<model>/<class>.gif
 
 
@@ -254,6 +255,10 @@ def load_run(params: Params, root: Path | str) -> RunFiles:
     run.damping_baseline = variant(*DAMPING_BASELINE, baseline=True)
     run.lagged_baseline = variant(*LAGGED_BASELINE, baseline=True)
     run.identified_baseline = variant(*IDENTIFIED_BASELINE, baseline=True)
+    run.velocity_lag = read_json(root / "metrics" / "velocity_lag.json")
+    if run.velocity_lag is not None and not all(isinstance(run.velocity_lag.get(k), (int, float))
+                                                for k in ("velocity_lag", "time_constant_ms", "fit_windows")):
+        raise ReportError("metrics/velocity_lag.json: needs numbers velocity_lag, time_constant_ms and fit_windows")
     run.test_horizon = _test_horizon(variants + [eval_baseline, *_physics_baselines(run)])
     return run
 
@@ -345,6 +350,11 @@ def _prediction_section(run: RunFiles) -> List[str]:
                      _seeds_note(v.evaluate)))
     lines += table(["Model", "Seen (mm^2)", "Unseen (mm^2)", "Total (mm^2)", "seeds"], rows)
     lines += ["", MSE_DEFINITION, ""]
+    lag = run.velocity_lag
+    lines += [f"The identified damping law's velocity lag (LSTM-DL's prior; metrics/velocity_lag.json): "
+              f"c = {fmt(lag['velocity_lag'])}, tau = -dt / ln c = {fmt(lag['time_constant_ms'])} ms, "
+              f"fitted on {int(lag['fit_windows'])} training windows." if lag is not None
+              else f"metrics/velocity_lag.json: {NOT_RUN}", ""]
     lines += _regime_tables(run, h)
     lines += _ranking_table(run)
     lines += _prediction_targets_section(run)
