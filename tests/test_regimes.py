@@ -211,8 +211,9 @@ def test_identified_damping_law_on_exact_law_data(blocks):
     train = BlockWindows(blocks / "train.npz", 5, 3)
     probe = DampingResidualLSTM(block_size=M)
     probe.set_normalizer(norm, DT)
-    assert fit_lag_on_windows([probe], train) == pytest.approx(0.0, abs=1e-3)
-    identified = ev.identified_damping_law_predictor(norm, DT, train)
+    lag = fit_lag_on_windows([probe], train)
+    assert lag == pytest.approx(0.0, abs=1e-3)
+    identified = ev.identified_damping_law_predictor(norm, DT, lag, M)
     windows = BlockWindows(blocks / "test.npz", 5, 3)
     hist, fut, _ = windows.batch(torch.arange(len(windows)))
     with torch.inference_mode():

@@ -236,17 +236,16 @@ def _identified_law(params: Params, normalizer, stats_path: Optional[Path], lag:
     MPC's model: Ka identified at every decision from the history, the velocity lag ``lag``
     (the ``velocity_lag`` stage's) or, without it, fitted on the training windows next to
     ``stats_path`` -- the same number that stage fits."""
-    from pipeline.data.datasets import BlockWindows
-    from pipeline.models.lstm_dl import identified_damping_law
+    from pipeline.models.lstm_dl import fit_split_velocity_lag, identified_damping_law
 
     dt = 1.0 / params.sim.control_hz
-    if lag is not None:
-        return identified_damping_law(normalizer, dt, lag=lag, block_size=params.preprocess.block_size)
-    train = (Path(stats_path) if stats_path is not None else DEFAULT_STATS).parent / "train.npz"
-    if not train.exists():
-        raise FileNotFoundError(f"{train}: no training blocks to fit the velocity lag on (run the preprocess stage)")
-    windows = BlockWindows(train, params.preprocess.history_blocks, params.train.horizon)
-    return identified_damping_law(normalizer, dt, windows)
+    if lag is None:
+        blocks = (Path(stats_path) if stats_path is not None else DEFAULT_STATS).parent
+        if not (blocks / "train.npz").exists():
+            raise FileNotFoundError(f"{blocks / 'train.npz'}: no training blocks to fit the velocity lag on "
+                                    "(run the preprocess stage)")
+        lag = fit_split_velocity_lag(blocks, params.preprocess.history_blocks, params.train.horizon, dt)["velocity_lag"]
+    return identified_damping_law(normalizer, dt, lag=lag, block_size=params.preprocess.block_size)
 
 
 class TrialRunner:

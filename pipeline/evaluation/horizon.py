@@ -56,7 +56,7 @@ from pipeline.data.datasets import BlocksFormatError, BlockWindows, load_split
 from pipeline.data.normalize import Normalizer
 from pipeline.models.damping_law import DampingLawPredictor
 from pipeline.models.io import list_seeds, load_model
-from pipeline.models.lstm_dl import identified_damping_law
+from pipeline.models.lstm_dl import fit_split_velocity_lag, identified_damping_law
 from pipeline.models.rollout import rollout  # the one multi-step prediction
 
 # m^2 -> mm^2
@@ -132,13 +132,12 @@ def lagged_damping_law_predictor(normalizer: Normalizer, dt: float) -> Predictor
     return predict
 
 
-def identified_damping_law_predictor(normalizer: Normalizer, dt: float, train_windows: Optional[BlockWindows],
-                                     lag: Optional[float] = None, block_size: Optional[int] = None) -> Predictor:
+def identified_damping_law_predictor(normalizer: Normalizer, dt: float, lag: float, block_size: int) -> Predictor:
     """The damping law with Ka identified per window from its history and the arm's velocity
-    lag ``lag``, or fitted on ``train_windows`` (:func:`pipeline.models.lstm_dl.identified_damping_law`):
-    LSTM-DL's prior alone, i.e. its untrained model.  The physics a learned residual has to
-    improve on; it needs no trial Ka (the recordings' commanded Ka is not what the arm does)."""
-    return model_predictor(identified_damping_law(normalizer, dt, train_windows, lag, block_size))
+    lag ``lag`` (:func:`pipeline.models.lstm_dl.identified_damping_law`): LSTM-DL's prior
+    alone, i.e. its untrained model.  The physics a learned residual has to improve on; it
+    needs no trial Ka (the recordings' commanded Ka is not what the arm does)."""
+    return model_predictor(identified_damping_law(normalizer, dt, lag=lag, block_size=block_size))
 
 
 # --------------------------------------------------------------------------- split files
@@ -478,10 +477,10 @@ def evaluate_variant(
     elif name == "damping_law_lagged":
         predictors = {-1: lagged_damping_law_predictor(normalizer, step_s)}
     elif name == "damping_law_identified":
-        train_windows = None if velocity_lag is not None else _windows(blocks_dir / "train.npz", history,
-                                                                         params.train.horizon)
-        predictors = {-1: identified_damping_law_predictor(normalizer, step_s, train_windows, velocity_lag,
-                                                           block_size)}
+        if velocity_lag is None:  # the velocity_lag stage's fit, here
+            _windows(blocks_dir / "train.npz", history, params.train.horizon)  # a clear error if there are none
+            velocity_lag = fit_split_velocity_lag(blocks_dir, history, params.train.horizon, step_s)["velocity_lag"]
+        predictors = {-1: identified_damping_law_predictor(normalizer, step_s, velocity_lag, block_size)}
     else:
         predictors = {}
         for seed, d in _seed_dirs(params, name, models_dir).items():
