@@ -135,6 +135,12 @@ def test_bad_shapes_raise(history_shape, future_shape, match):
         rollout(model, torch.zeros(history_shape), torch.zeros(future_shape))
 
 
+# The fast path regroups the same float32 arithmetic: its rounding differs from the autograd
+# path's by a few ulps per block, and by how many depends on the CPU's BLAS kernels (seen: up to
+# 3.3e-6 on outputs of ~1 on an AMD EPYC host); a wrong regrouping is off by 1e-3 or more.
+FAST_PATH_TOL = dict(rtol=1e-5, atol=2e-6)
+
+
 def _autograd_and_fast(model, history, future):
     """The rollout with autograd (the training path) and without (the fast path)."""
     with torch.enable_grad():
@@ -153,14 +159,14 @@ def test_fast_path_equals_autograd_path(arch, pairing, B, K, L, H):
     history, future = _inputs(B=B, L=L, K=K, H=H, seed=4)
     ref, fast = _autograd_and_fast(model, history, future)
     assert fast.shape == ref.shape == (K, H, M, 3)
-    torch.testing.assert_close(fast, ref, rtol=0, atol=2e-6)
+    torch.testing.assert_close(fast, ref, **FAST_PATH_TOL)
     # a force held over each block (expanded over M, as the MPC's candidates) takes the
     # summed-weights branch and still computes the same function
     held = future[:, :, :1].expand(K, H, M, 3)
     ref, fast = _autograd_and_fast(model, history, held)
-    torch.testing.assert_close(fast, ref, rtol=0, atol=2e-6)
+    torch.testing.assert_close(fast, ref, **FAST_PATH_TOL)
     with torch.no_grad():
-        torch.testing.assert_close(rollout(model, history, held), ref, rtol=0, atol=2e-6)
+        torch.testing.assert_close(rollout(model, history, held), ref, **FAST_PATH_TOL)
 
 
 @pytest.mark.parametrize("arch", ["lstm", "rnn"])
@@ -175,12 +181,12 @@ def test_fast_path_follows_weight_and_history_changes(arch, pairing):
             p.add_(0.05)
     ref, fast = _autograd_and_fast(model, history, future)
     assert not torch.allclose(fast, before)
-    torch.testing.assert_close(fast, ref, rtol=0, atol=2e-6)
+    torch.testing.assert_close(fast, ref, **FAST_PATH_TOL)
     # the encoded history is reused only for the very same, unchanged history tensor
     history[0, 0, 0, 0] += 1.0
     ref2, fast2 = _autograd_and_fast(model, history, future)
     assert not torch.allclose(ref2, ref)
-    torch.testing.assert_close(fast2, ref2, rtol=0, atol=2e-6)
+    torch.testing.assert_close(fast2, ref2, **FAST_PATH_TOL)
 
 
 @pytest.mark.parametrize("arch", ["lstm", "rnn"])
