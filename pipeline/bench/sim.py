@@ -9,13 +9,22 @@ times both with the thread's CPU clock (on a shared, loaded machine the wall clo
 counts the time other processes hold the core).  The trial and the bare stepping are timed
 in turn ``--repeats`` times (the same trial each time) and the fastest of each is
 reported, so that a load change on a shared machine hits both alike.
+
+The ratio has two parts, which the output gives apart.  Each repeat also runs the trial once
+more with ``stepSimulation`` timed call by call: ``trial_physics_s`` is the time pybullet's
+steps take inside the trial (the fastest repeat's), against the same number of bare steps.
+Bare stepping holds the arm at rest, where pybullet's solver meets its residual threshold in
+few iterations; in the trial the motors drive the arm against the cutting force, and each
+step costs more.  ``overhead_us_per_control_step`` = (trial wall time - its physics) per
+control step: the controller, force law, sensor and recording, i.e. this project's Python.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
-from typing import Any, Dict
+from contextlib import contextmanager
+from typing import Any, Dict, Iterator, List
 
 import numpy as np
 import pybullet as pb
@@ -32,6 +41,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="trial and bare stepping timed in turn this many times, the fastest of each kept")
 
 
+@contextmanager
+def physics_timed(clock: Any) -> Iterator[List[float]]:
+    """Time every ``pb.stepSimulation`` call made inside the block: yields ``[seconds, calls]``.
+    The env looks the function up on the module at each step, so the wrapper sees them all;
+    the original is put back on exit."""
+    step = pb.stepSimulation
+    acc = [0.0, 0]
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        t0 = clock()
+        try:
+            return step(*args, **kwargs)
+        finally:
+            acc[0] += clock() - t0
+            acc[1] += 1
+
+    pb.stepSimulation = timed
+    try:
+        yield acc
+    finally:
+        pb.stepSimulation = step
+
+
 def run(args: argparse.Namespace) -> Dict[str, Any]:
     from pipeline.sim.env import CuttingEnv
     from pipeline.data.tracking import run_tracking_trial
@@ -45,7 +77,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     repeats = int(getattr(args, "repeats", 3))
     if repeats < 1:
         raise ValueError(f"--repeats: must be >= 1, got {repeats}")
-    wall = bare = float("inf")
+    wall = bare = physics = float("inf")
     with CuttingEnv(params.sim) as env:
         run_tracking_trial(params, name, cls.gains.cls, size, 0, env=env, timeout_s=0.5)  # warm-up
         c = env.client
@@ -53,6 +85,10 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
             t0 = clock()
             trial = run_tracking_trial(params, name, cls.gains.cls, size, 0, env=env)
             wall = min(wall, clock() - t0)
+            with physics_timed(clock) as acc:
+                run_tracking_trial(params, name, cls.gains.cls, size, 0, env=env)
+            physics = min(physics, float(acc[0]))  # as the wall time, with the reset's one tare step
+            physics_calls = int(acc[1])
             env.reset(name, cls, size, 0)
             physics_steps = (len(trial) - 1) * int(params.sim.substeps)
             t0 = clock()
@@ -60,6 +96,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
                 pb.stepSimulation(physicsClientId=c)
             bare = min(bare, clock() - t0)
     sim_time = float(trial.t[-1])
+    control_steps = max(len(trial) - 1, 1)
     return {
         "object": name,
         "clock": "thread_cpu" if cpu else "wall",
@@ -73,7 +110,13 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         "realtime_factor": sim_time / wall,
         "bare_realtime_factor": sim_time / bare,
         "ratio_to_bare_pybullet": wall / bare,
-        "us_per_control_step": wall / max(len(trial) - 1, 1) * 1e6,
+        "us_per_control_step": wall / control_steps * 1e6,
+        "trial_physics_s": physics,
+        "trial_physics_calls": physics_calls,
+        "trial_physics_us_per_physics_step": physics / max(physics_steps, 1) * 1e6,
+        "bare_us_per_physics_step": bare / max(physics_steps, 1) * 1e6,
+        "trial_physics_to_bare": physics / bare,
+        "overhead_us_per_control_step": (wall - physics) / control_steps * 1e6,
     }
 
 
@@ -86,4 +129,8 @@ def describe(result: Dict[str, Any]) -> str:
         f"({r['us_per_control_step']:.0f} us per control step)",
         f"  bare pybullet stepping: {r['bare_wall_time_s']:.2f} s ({r['bare_realtime_factor']:.1f}x real time); "
         f"trial / bare = {r['ratio_to_bare_pybullet']:.2f}",
+        f"  of which pybullet's steps in the trial: {r['trial_physics_s']:.2f} s "
+        f"({r['trial_physics_us_per_physics_step']:.1f} us each against {r['bare_us_per_physics_step']:.1f} bare: "
+        f"x{r['trial_physics_to_bare']:.2f}, the solver on the loaded arm); "
+        f"the rest {r['overhead_us_per_control_step']:.0f} us per control step (controller, force law, sensor, recording)",
     ])
