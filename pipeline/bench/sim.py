@@ -13,9 +13,8 @@ reported, so that a load change on a shared machine hits both alike.
 The ratio has two parts, which the output gives apart.  Each repeat also runs the trial once
 more with ``stepSimulation`` timed call by call: ``trial_physics_s`` is the time pybullet's
 steps take inside the trial (the fastest repeat's), against the same number of bare steps.
-Bare stepping holds the arm at rest, where pybullet's solver meets its residual threshold in
-few iterations; in the trial the motors drive the arm against the cutting force, and each
-step costs more.  ``overhead_us_per_control_step`` = (trial wall time - its physics) per
+Bare stepping holds the arm at rest; in the trial the motors drive the arm against the
+cutting force, and a step costs more the more pybullet's constraint solver has to do.  ``overhead_us_per_control_step`` = (trial wall time - its physics) per
 control step: the controller, force law, sensor and recording, i.e. this project's Python.
 """
 
