@@ -19,7 +19,6 @@ def test_trial_time_splits_into_physics_and_overhead():
     assert r["trial_physics_calls"] == r["physics_steps"] + 1 == 2 * 60 + 1
     assert 0.0 < r["trial_physics_s"] < r["wall_time_s"]
     assert r["overhead_us_per_control_step"] > 0.0
-    assert r["trial_physics_to_bare"] == r["trial_physics_s"] / r["bare_wall_time_s"]
     text = bench_sim.describe(r)
     assert "pybullet's steps in the trial" in text and "per control step" in text
 

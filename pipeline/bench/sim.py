@@ -14,8 +14,9 @@ The ratio has two parts, which the output gives apart.  Each repeat also runs th
 more with ``stepSimulation`` timed call by call: ``trial_physics_s`` is the time pybullet's
 steps take inside the trial (the fastest repeat's), against the same number of bare steps.
 Bare stepping holds the arm at rest; in the trial the motors drive the arm against the
-cutting force, and a step costs more the more pybullet's constraint solver has to do.  ``overhead_us_per_control_step`` = (trial wall time - its physics) per
-control step: the controller, force law, sensor and recording, i.e. this project's Python.
+cutting force, and a step costs more the more pybullet's constraint solver has to do.
+``overhead_us_per_control_step`` = (trial wall time - its physics) per control step: the
+controller, force law, sensor and recording, i.e. this project's Python.
 """
 
 from __future__ import annotations
@@ -130,6 +131,6 @@ def describe(result: Dict[str, Any]) -> str:
         f"trial / bare = {r['ratio_to_bare_pybullet']:.2f}",
         f"  of which pybullet's steps in the trial: {r['trial_physics_s']:.2f} s "
         f"({r['trial_physics_us_per_physics_step']:.1f} us each against {r['bare_us_per_physics_step']:.1f} bare: "
-        f"x{r['trial_physics_to_bare']:.2f}, the solver on the loaded arm); "
+        f"x{r['trial_physics_to_bare']:.2f}: the arm under load); "
         f"the rest {r['overhead_us_per_control_step']:.0f} us per control step (controller, force law, sensor, recording)",
     ])
