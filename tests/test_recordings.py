@@ -135,6 +135,25 @@ def test_a_long_gap_splits_the_trial(src, tmp_path):
     assert summary.dropped == ["06_05_12_s1"]
 
 
+def test_a_folder_without_set_point_imports_and_other_topics_are_ignored(src, tmp_path, caplog):
+    """The published campaign's folders also hold ``velocities.txt`` and some Ka far below the
+    shared ones (1e-4); a folder missing ``trajectory.txt`` still gives its measured signals."""
+    folder = src / "06_05" / "06"
+    (folder / "trajectory.txt").unlink()
+    (folder / "velocities.txt").write_text("not,a,topic,we,read\n1,2\n")
+    desc = src / "descriptions.csv"
+    desc.write_bytes(desc.read_bytes().replace(b"06_05/06;0,005;", b"06_05/06;0,0001;"))
+    with caplog.at_level(logging.WARNING):
+        import_recordings(src, tmp_path / "out")
+    tr = load_trial(tmp_path / "out" / "carrot" / "06_05_06.npz")
+    assert "06_05/06: no trajectory.txt" in caplog.text.replace("\\", "/")
+    assert np.isnan(tr.p_d).all() and "no trajectory.txt" in tr.meta["p_d"]
+    assert tr.meta["ka"] == 1e-4
+    abs_t = (tr.meta["start_ns"] - T0) * 1e-9 + tr.t
+    np.testing.assert_allclose(tr.p, signal("positions", abs_t), atol=1e-9)
+    np.testing.assert_allclose(tr.f_r, signal("f_ref", abs_t), atol=1e-9)
+
+
 def test_descriptions_parse_decimal_commas(src):
     d = read_descriptions(src / "descriptions.csv")
     assert set(d) == {"06_05/06", "06_05/12"}

@@ -11,6 +11,10 @@ file                columns used (after ``%time``, ns)             becomes
 ``trajectory.txt``  ``field.data``                                 ``p_d[:, 1]`` (Y set-point)
 ==================  =============================================  ==========================
 
+(``trajectory.txt`` may be missing: the trial is imported with ``p_d`` all NaN and a
+warning, since nothing downstream learns from the set-point; other files in the folder,
+e.g. ``velocities.txt``, are ignored)
+
 and ``SRC/descriptions.csv`` (``;`` separated, decimal commas): ``Folder name;Ka;Duration (s);
 Sawing range (m);Repetitions;Z decrements (m);Object``.
 
@@ -47,6 +51,7 @@ TOPICS: Dict[str, Tuple[str, ...]] = {
     "trajectory": ("field.data",),
 }
 MEASURED = ("positions", "forces", "f_ref")  # interpolated linearly; define the common span
+SET_POINT = "trajectory"  # optional: only p_d's Y, which no stage learns from
 TIME_COLUMN = "%time"
 DESCRIPTION_COLUMNS = ("Folder name", "Ka", "Duration (s)", "Sawing range (m)", "Repetitions",
                        "Z decrements (m)", "Object")
@@ -249,11 +254,12 @@ def resample(topics: Dict[str, Topic], start_ns: int, end_ns: int, rate_hz: floa
         x = (topic.t_ns - start_ns).astype(np.float64)
         return np.stack([np.interp(grid_rel, x, topic.values[:, j]) for j in range(topic.values.shape[1])], axis=1)
 
-    traj = topics["trajectory"]
-    j = np.searchsorted((traj.t_ns - start_ns).astype(np.float64), grid_rel, side="right") - 1
     p_d = np.full((n, 3), np.nan)
-    has = j >= 0  # zero-order hold: the last set-point published at or before the grid time
-    p_d[has, 1] = traj.values[j[has], 0]
+    traj = topics.get(SET_POINT)
+    if traj is not None:
+        j = np.searchsorted((traj.t_ns - start_ns).astype(np.float64), grid_rel, side="right") - 1
+        has = j >= 0  # zero-order hold: the last set-point published at or before the grid time
+        p_d[has, 1] = traj.values[j[has], 0]
     return {"t": k / rate_hz, "p": lin(topics["positions"]), "f_s": lin(topics["forces"]),
             "f_r": lin(topics["f_ref"]), "p_d": p_d}
 
@@ -267,7 +273,12 @@ def find_trial_folders(src: Path) -> List[Path]:
 def convert_folder(folder: Path, rel: str, desc: Optional[Description], rate_hz: float,
                    max_gap_s: float, min_segment_s: float, summary: ImportSummary) -> List[ImportedTrial]:
     """One ``DATE/NN`` folder -> its trial segments (not written yet)."""
-    topics = {name: read_topic(folder / f"{name}.txt", cols) for name, cols in TOPICS.items()}
+    topics = {name: read_topic(folder / f"{name}.txt", cols) for name, cols in TOPICS.items()
+              if name != SET_POINT or (folder / f"{name}.txt").exists()}
+    if SET_POINT not in topics:
+        msg = f"{folder}: no {SET_POINT}.txt; imported with p_d NaN (no sawing set-point)"
+        log.warning(msg)
+        summary.warnings.append(msg)
     date, nn = rel.split("/")
     base_id = f"{date}_{nn}"
     obj = desc.object if desc else UNKNOWN_OBJECT
@@ -308,8 +319,9 @@ def convert_folder(folder: Path, rel: str, desc: Optional[Description], rate_hz:
             "rate_hz": rate_hz,
             "max_gap_ms": round(max(seg_gaps.values()) * 1e3, 3),
             "topic_rate_hz": {k: round((len(topics[k].t_ns) - 1) / ((topics[k].t_ns[-1] - topics[k].t_ns[0]) * 1e-9), 1)
-                              for k in TOPICS},
-            "p_d": "Y: trajectory.txt set-point (zero-order hold, NaN before the first message); X, Z: NaN",
+                              for k in topics},
+            "p_d": ("Y: trajectory.txt set-point (zero-order hold, NaN before the first message); X, Z: NaN"
+                    if SET_POINT in topics else "NaN: the folder has no trajectory.txt"),
             "f_s": "forces.txt force as recorded (not re-tared)",
         }
         if desc is not None:
