@@ -14,11 +14,19 @@ least disturbed by other processes); the overhead ratio is the median of adjacen
 start-up included) with 1 worker (the N seeds as one ensemble) and with ``train.workers``:
 the throughput is seeds x epochs x train windows per wall-clock second, and the cost is
 core-seconds (wall x workers) per seed-epoch, the figure to compare with one seed's epoch.
+With ``train.workers`` >= 2 it also times two variants trained side by side, each its N
+seeds as one ensemble in its own process (two runs of ``lstm``, as two variants of one size):
+``side_by_side_to_one_after_other`` is that wall time over twice the ``train.workers`` run's,
+i.e. what one training stage for two variants would take against the two stages one after
+the other (the default dvc.yaml: one stage per variant).  ``--seed-epochs`` lengthens these
+runs so that process start-up weighs as little as in the real stage.
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import multiprocessing
 import tempfile
 import time
 from pathlib import Path
@@ -48,6 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="optimizer steps per Lightning batch; 0 = train.steps_per_batch of params.yaml")
     parser.add_argument("--scale", type=float, default=1.0, help="fraction of the paper's data size")
     parser.add_argument("--seeds", type=int, default=3, help="seeds trained together (0 = skip that part)")
+    parser.add_argument("--seed-epochs", type=int, default=0,
+                        help="epochs of each seeds run (0 = train.horizon: one per horizon, as in the test profile)")
 
 
 def _write_split(path: Path, n_blocks: int, n_trials: int, M: int, rng: np.random.Generator) -> None:
@@ -137,26 +147,45 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     }
 
 
+def _train_lstm(params: Any, blocks: Path, root: Path, workers: int) -> None:
+    """Variant ``lstm``'s seeds under ``root`` (a module-level function: a spawned worker runs it)."""
+    train_seeds(params, "lstm", blocks, root / "models", root / "live", workers=workers, cache_dir=root / "cache",
+                progress=False)
+
+
 def _seeds_throughput(args: argparse.Namespace, blocks: Path, train_windows: int) -> Dict[str, Any]:
     """Wall-clock seconds of :func:`train_seeds` for ``args.seeds`` seeds with 1 worker and
     with ``train.workers``, as seeds x windows per second."""
     (blocks / "stats.json").write_text("{}")
-    # variant lstm (one phase at H): train.horizon epochs
+    # variant lstm: one phase at H of (H - 1) x epochs_per_horizon + final_epochs epochs
+    H = load_params(PROJECT_ROOT).train.horizon
+    final = max(1, args.seed_epochs - (H - 1)) if args.seed_epochs else 1  # lstm: one phase, all epochs at H
     params = load_params(PROJECT_ROOT, overrides=[
         f"train.seeds=[{','.join(str(s) for s in range(args.seeds))}]",
-        "train.epochs_per_horizon=1", "train.final_epochs=1",
+        "train.epochs_per_horizon=1", f"train.final_epochs={final}",
     ] + ([f"train.batch_size={args.batch_size}"] if args.batch_size else []))
     epochs = params.train.epochs_per_horizon * (params.train.horizon - 1) + params.train.final_epochs
     out: Dict[str, Any] = {"seeds": args.seeds, "seed_epochs": epochs, "workers": params.train.workers}
     for workers in sorted({1, params.train.workers}):
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()
-            train_seeds(params, "lstm", blocks, Path(tmp) / "models", Path(tmp) / "live", workers=workers,
-                        cache_dir=Path(tmp) / "cache", progress=False)
+            _train_lstm(params, blocks, Path(tmp) / "a", workers)
             wall = time.perf_counter() - t
         out[f"seeds_wall_s_w{workers}"] = wall
         out[f"seed_windows_per_s_w{workers}"] = args.seeds * epochs * train_windows / wall
         out[f"seed_epoch_s_w{workers}"] = wall * workers / (args.seeds * epochs)  # CPU-seconds per seed-epoch
+    if params.train.workers >= 2:
+        with tempfile.TemporaryDirectory() as tmp:
+            # spawn, as train_seeds does; the other variant starts first, this one trains meanwhile
+            ctx = multiprocessing.get_context("spawn")
+            t = time.perf_counter()
+            with concurrent.futures.ProcessPoolExecutor(1, mp_context=ctx) as pool:
+                other = pool.submit(_train_lstm, params, blocks, Path(tmp) / "b", 1)
+                _train_lstm(params, blocks, Path(tmp) / "a", 1)
+                other.result()
+            wall = time.perf_counter() - t
+        out["side_by_side_wall_s"] = wall
+        out["side_by_side_to_one_after_other"] = wall / (2 * out[f"seeds_wall_s_w{params.train.workers}"])
     return out
 
 
@@ -173,4 +202,7 @@ def describe(r: Dict[str, Any]) -> str:
           + [f"    {w} worker(s): {r[f'seeds_wall_s_w{w}']:.1f} s wall = {r[f'seed_windows_per_s_w{w}']:.0f} "
              f"seeds x windows/s, {r[f'seed_epoch_s_w{w}']:.2f} core-s per seed-epoch"
              for w in sorted({1, r['workers']})] if r.get("seeds") else []),
+        *([f"  two variants side by side (each's {r['seeds']} seeds as one ensemble, one process each): "
+           f"{r['side_by_side_wall_s']:.1f} s wall = {r['side_by_side_to_one_after_other']:.2f} x the two "
+           f"one after the other with {r['workers']} workers"] if "side_by_side_wall_s" in r else []),
     ])
