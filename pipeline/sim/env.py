@@ -100,6 +100,10 @@ class CuttingEnv:
         self._outcome: Optional[str] = None
         self._q: list = []
         self._edge: tuple = ()
+        # the velocity loop's lag: u_k = c u_(k-1) + (1 - c) u_cmd per control step (0: u = u_cmd)
+        lag = float(sim.command_lag_s)
+        self._lag_c = math.exp(-self.dt / lag) if lag > 0 else 0.0
+        self._u = (0.0, 0.0, 0.0)
 
     # ------------------------------------------------------------------ lifecycle
     def _ensure_world(self) -> None:
@@ -166,6 +170,7 @@ class CuttingEnv:
         self._torque_time = 0.0
         self._done = False
         self._outcome = None
+        self._u = (0.0, 0.0, 0.0)  # at rest
         return self._observe()
 
     # ------------------------------------------------------------------ stepping
@@ -189,6 +194,11 @@ class CuttingEnv:
         ux, uy, uz = float(u[0]), float(u[1]), float(u[2])
         if not (math.isfinite(ux) and math.isfinite(uy) and math.isfinite(uz)):
             return self._finish("non_finite")
+        c_lag = self._lag_c
+        if c_lag:
+            ax, ay, az = self._u
+            b = 1.0 - c_lag
+            ux, uy, uz = self._u = (c_lag * ax + b * ux, c_lag * ay + b * uy, c_lag * az + b * uz)
         robot.command(robot.joint_velocities(self._q, (ux, uy, uz), self._edge[1]))
         (x, y, z), _, (vx, vy, vz) = self._edge
         body, link, weight, h = robot.body, robot.knife_link, self._weight, self._dt_phys
@@ -249,14 +259,14 @@ class CuttingEnv:
         bid = pb.saveState(physicsClientId=self.client)
         py = (self.law.get_state() if self.law else None, self.sensor.get_state(), self._t, self._steps,
               self._torque_time, self._done, self._outcome, list(self._q), list(self._torques),
-              self._reaction, self._edge, self.robot.get_state())
+              self._reaction, self._edge, self.robot.get_state(), self._u)
         return SimState(bid, py)
 
     def restore_state(self, token: SimState) -> None:
         """Return to a snapshot of :meth:`save_state` (same object: valid until the next reset)."""
         pb.restoreState(stateId=token.bullet_id, physicsClientId=self.client)
         (law, sensor, self._t, self._steps, self._torque_time, self._done, self._outcome, q, tq,
-         self._reaction, self._edge, robot) = token.python
+         self._reaction, self._edge, robot, self._u) = token.python
         self.robot.set_state(robot)
         self._q, self._torques = list(q), list(tq)
         if self.law is not None and law is not None:
