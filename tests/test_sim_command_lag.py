@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.config import PROJECT_ROOT, load_params
+from pipeline.config import PROJECT_ROOT, ParamsError, load_params
 from pipeline.sim.env import CuttingEnv
 from pipeline.sim.objects import sample_size
 
@@ -57,5 +57,5 @@ def test_the_lag_is_part_of_the_snapshot():
 
 
 def test_a_negative_lag_is_refused_with_its_key():
-    with pytest.raises(Exception, match="sim.command_lag_s"):
+    with pytest.raises(ParamsError, match="sim.command_lag_s"):
         load_params(PROJECT_ROOT, overrides=["sim.command_lag_s=-0.01"])
