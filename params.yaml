@@ -30,7 +30,7 @@ sim:
   board_stiffness: 1.0e4     # N/m
   board_damping: 20.0        # N s/m
   success_margin: 5.0e-4     # m: edge this close to the board = success
-  command_lag_s: 0.0         # s: first-order lag of the arm's velocity loop on u (0: none; 0.0425 s: the YuMi recordings' fitted lag, docs/materials.md)
+  command_lag_s: 0.0425      # s: first-order lag of the arm's velocity loop on u: the YuMi recordings' (velocity_lag fits the sim's training split as their carrot ones, docs/materials.md); 0: the Panda's motors alone
 
 collect:
   seed: 0

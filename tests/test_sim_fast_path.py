@@ -47,6 +47,9 @@ class ReferenceEnv(CuttingEnv):
         ux, uy, uz = float(u[0]), float(u[1]), float(u[2])
         if not (math.isfinite(ux) and math.isfinite(uy) and math.isfinite(uz)):
             return self._finish("non_finite")
+        if self._lag_c:  # the arm's velocity loop: u_k = c u_(k-1) + (1 - c) u_cmd
+            lagged = self._lag_c * np.array(self._u) + (1.0 - self._lag_c) * np.array((ux, uy, uz))
+            self._u = ux, uy, uz = tuple(float(v) for v in lagged)
         robot.command(_reference_joint_velocities(robot, self._q, (ux, uy, uz), self._edge[1]))
         pos, _, vel = self._edge
         x, y, z = pos
@@ -70,9 +73,12 @@ class ReferenceEnv(CuttingEnv):
         return obs
 
 
-@pytest.mark.parametrize("name", ["cucumber", "potato"])
-def test_lean_step_gives_the_same_trial(name):
-    params = load_params(PROJECT_ROOT, profiles=["test"], overrides=["sim.start_clearance=0.002"])
+@pytest.mark.parametrize("name, lag", [("cucumber", None), ("potato", None), ("potato", 0.0)])
+def test_lean_step_gives_the_same_trial(name, lag):
+    """With the default velocity lag, and without one (``lag`` 0)."""
+    extra = [] if lag is None else [f"sim.command_lag_s={lag}"]
+    params = load_params(PROJECT_ROOT, profiles=["test"], overrides=["sim.start_clearance=0.002"] + extra)
+    assert params.sim.command_lag_s > 0 or lag == 0.0
     cls = params.classes[name]
     size = {k: float(np.mean(getattr(cls.size, k))) for k in ("width", "height", "length", "wall")}
     trials = []

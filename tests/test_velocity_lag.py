@@ -130,7 +130,7 @@ def test_a_bad_lag_file_is_named(tmp_path):
 
     path.write_text(json.dumps(velocity_lag_record(0.2851, 0.005, 100)))
     assert read_velocity_lag(path) == 0.2851
-    assert velocity_lag_record(0.2851, 0.005, 100)["time_constant_ms"] == 3.984  # the default run's c
+    assert velocity_lag_record(0.2851, 0.005, 100)["time_constant_ms"] == 3.984  # the fit without the arm's lag (sim.command_lag_s 0)
     assert velocity_lag_record(0.0, 0.005, 100)["time_constant_ms"] == 0.0
 
 
