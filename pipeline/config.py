@@ -147,7 +147,7 @@ class SimConfig:
     board_stiffness: float = _f(1.0e4, gt=0)  # N/m, the board under the edge
     board_damping: float = _f(20.0, ge=0)  # N s/m
     success_margin: float = _f(5.0e-4, ge=0)  # m, edge this close to the board = success
-    command_lag_s: float = _f(0.0, ge=0)  # s, first-order lag of the arm's velocity loop on the command (0: none)
+    command_lag_s: float = _f(0.0425, ge=0)  # s, first-order lag of the arm's velocity loop on the command: the YuMi recordings' (0: none)
 
 
 # --------------------------------------------------------------------------- collect
