@@ -89,6 +89,42 @@ def test_resume_matches_uninterrupted(tmp_path, blocks_dir, params):
         torch.testing.assert_close(va, vb, msg=k)
 
 
+@pytest.mark.parametrize("metric", ["val_loss", "train_loss"])
+def test_kill_between_an_epochs_log_writes_resumes_whole(tmp_path, blocks_dir, params, monkeypatch, metric):
+    """A SIGKILL lands between the files of one epoch: validation's metrics are written when it
+    ends, the training loss after the epoch's checkpoint.  Killed while epoch 1's ``metric``
+    is being logged, the resumed run still gives the uninterrupted run's curve, model and
+    DVCLive directory, with one row per epoch (they come from the checkpoint's history)."""
+    from pipeline.models.train import EpochLogger
+
+    cache = tmp_path / "cache"
+    full = train_variant(params, "rnn", blocks_dir, tmp_path / "full", seed=0, live_dir=tmp_path / "full_live",
+                         cache_dir=cache)
+    log_metrics = EpochLogger.log_metrics
+
+    def killed(self, metrics, step=None):
+        if metric in metrics and int(metrics["epoch"]) == 1:
+            raise RuntimeError("killed")
+        log_metrics(self, metrics, step)
+
+    monkeypatch.setattr(EpochLogger, "log_metrics", killed)
+    with pytest.raises(RuntimeError, match="killed"):
+        train_variant(params, "rnn", blocks_dir, tmp_path / "part", seed=0, live_dir=tmp_path / "part_live",
+                      cache_dir=cache)
+    monkeypatch.setattr(EpochLogger, "log_metrics", log_metrics)
+    # the epoch-1 checkpoint exists only once its training loss is known (the kill at val_loss
+    # resumes from epoch 0's)
+    done = torch.load(next(cache.rglob("last.ckpt")), weights_only=False)["epoch"]
+    assert done == {"val_loss": 0, "train_loss": 1}[metric]
+    resumed = train_variant(params, "rnn", blocks_dir, tmp_path / "part", seed=0, live_dir=tmp_path / "part_live",
+                            cache_dir=cache)
+    assert resumed["resumed"] and resumed["curve"] == full["curve"]
+    assert [r["epoch"] for r in read_curve(tmp_path / "part_live")] == list(range(full["epochs"]))
+    assert _digest(tmp_path / "part_live") == _digest(tmp_path / "full_live")
+    for name in ("model.pt", "curve.csv"):
+        assert (tmp_path / "part" / name).read_bytes() == (tmp_path / "full" / name).read_bytes()
+
+
 def test_ensemble_resume_matches_uninterrupted(tmp_path, blocks_dir, params):
     """Two seeds trained together, killed mid-run and resumed: the same files as one run."""
     from pipeline.models.train import train_group

@@ -61,6 +61,9 @@ class DynamicsModule(pl.LightningModule):
         self.horizon = max_horizon  # the Curriculum callback sets it each epoch
         self._val_sums: Dict[str, torch.Tensor] = {}
         self._train_sum, self._train_n = torch.zeros(model.size), 0
+        # per member, one row per finished epoch, as logged; in the checkpoint, so a resumed
+        # run has the whole curve whatever a kill left in the loggers' files
+        self.history: List[List[Dict[str, float]]] = [[] for _ in range(model.size)]
 
     def metric_name(self, name: str, e: int) -> str:
         """``name`` of member ``e``: as is for a single member, else ``seed<s>/name``."""
@@ -107,7 +110,21 @@ class DynamicsModule(pl.LightningModule):
     def on_train_epoch_end(self) -> None:
         for e, m in enumerate(self.member_metrics()):
             self.log(self.metric_name("train_loss", e), m["train_loss"])
+            self.history[e].append(self.history_row(m))
         self._log_axis()
+
+    def history_row(self, metrics: Dict[str, float]) -> Dict[str, float]:
+        """The epoch's row of :attr:`history`: ``step``, ``epoch`` and the member's metrics with
+        the values the loggers get (``self.log`` stores a float32 tensor)."""
+        logged = {k: float(torch.tensor(float(v), dtype=torch.float32)) for k, v in metrics.items()}
+        return {"step": int(self.trainer.global_step - 1), "epoch": int(self.current_epoch),
+                **logged, "horizon": int(metrics["horizon"])}
+
+    def on_save_checkpoint(self, checkpoint: Dict[str, object]) -> None:
+        checkpoint["history"] = self.history
+
+    def on_load_checkpoint(self, checkpoint: Dict[str, object]) -> None:
+        self.history = [list(rows) for rows in checkpoint["history"]]
 
     def _log_axis(self) -> None:
         """The loggers' x axis: ``step`` = the epoch's last optimizer step (0-based; Lightning

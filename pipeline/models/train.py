@@ -20,7 +20,9 @@ Resumable: DVC deletes a stage's outs before it runs, so the checkpoint lives ou
 in ``<cache_dir>/<name>/seed<s...>-<hash>/last.ckpt`` (hash of the variant's and the train
 params, L, the data's stats.json and the group's seeds); an interrupted run resumes from it,
 a finished run deletes it.  The DVCLive directories live next to the checkpoint while
-training (a resumed run appends to them) and are copied to the ``live_dirs`` at the end."""
+training (the live view; a resumed run appends to them); the ``live_dirs`` are written at the
+end from the per-epoch history the module keeps in its checkpoint (:func:`write_live`), so a
+kill at any instant leaves no torn or doubled epoch in them."""
 
 from __future__ import annotations
 
@@ -145,6 +147,21 @@ def read_curve(live_dir: Path | str) -> List[Dict[str, float]]:
             for s in sorted(by_step)]
 
 
+def write_live(live_dir: Path | str, history: Sequence[Dict[str, float]]) -> None:
+    """A run's DVCLive directory (``metrics.json`` and ``plots/metrics/*.tsv``, one row per
+    epoch at its ``step``) written from the module's checkpointed history, not copied from
+    the files logged during training: a SIGKILL between the validation's and the training's
+    writes of an epoch leaves those torn, and the checkpoint already holds that epoch."""
+    live_dir = Path(live_dir)
+    shutil.rmtree(live_dir, ignore_errors=True)
+    live = StageLive(dir=str(live_dir), resume=False, save_dvc_exp=False, dvcyaml=None, report=None)
+    for row in history:
+        live.step = int(row["step"])
+        for column in CURVE_COLUMNS:  # as the loggers write them: every value a float but the epoch
+            live.log_metric(LIVE_NAMES[column], int(row[column]) if column == "epoch" else float(row[column]))
+    live.make_summary()
+
+
 def write_curve(path: Path | str, rows: Sequence[Dict[str, float]], extra: Optional[Dict[str, Any]] = None) -> None:
     """Write curve rows as CSV (``extra`` columns, e.g. ``seed``, first)."""
     path = Path(path)
@@ -198,8 +215,10 @@ def make_trainer(curriculum: Curriculum, callbacks: Sequence[pl.Callback] = (),
     if ckpt_dir is not None:
         # save_top_k=1 without a monitor keeps the newest epoch; Lightning only refreshes
         # last.ckpt when it saved a checkpoint that epoch (save_top_k=0 saves it only at the end)
+        # saved at the train epoch's end, after the module recorded the epoch in its history
+        # (at validation's end, the default, the epoch's training loss is not yet known)
         extra.append(ModelCheckpoint(dirpath=ckpt_dir, filename="newest", save_last=True, save_top_k=1,
-                                     enable_version_counter=False))
+                                     enable_version_counter=False, save_on_train_epoch_end=True))
     return pl.Trainer(
         max_epochs=curriculum.total_epochs, accelerator="cpu", devices=1, deterministic=True,
         logger=logger if logger is not None else False, enable_progress_bar=False, enable_model_summary=False,
@@ -360,8 +379,8 @@ def train_group(
         )
     seconds = time.perf_counter() - start
     results: Dict[int, Dict[str, Any]] = {}
-    for seed, model, final, run_live in zip(seeds, ensemble.members(), module.member_metrics(), run_lives):
-        rows = read_curve(run_live)
+    for seed, model, final, history in zip(seeds, ensemble.members(), module.member_metrics(), module.history):
+        rows = [{c: row[c] for c in CURVE_COLUMNS} for row in history]
         metrics = {  # exact floats (DVCLive's files hold the logged float32)
             "val_loss": final["val_loss_h"],
             "train_loss": final["train_loss"], "epochs": curriculum.total_epochs,
@@ -380,8 +399,7 @@ def train_group(
         write_curve(out_dir / CURVE_FILE, rows)
         live_dir = live_dirs.get(seed)
         if live_dir is not None:
-            shutil.rmtree(live_dir, ignore_errors=True)
-            shutil.copytree(run_live, live_dir)
+            write_live(live_dir, history)
         results[seed] = {**metrics, "curve": rows}
     shutil.rmtree(ckpt_dir, ignore_errors=True)
     return results
