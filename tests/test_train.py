@@ -125,6 +125,28 @@ def test_kill_between_an_epochs_log_writes_resumes_whole(tmp_path, blocks_dir, p
         assert (tmp_path / "part" / name).read_bytes() == (tmp_path / "full" / name).read_bytes()
 
 
+@pytest.mark.parametrize("damage", ["torn", "no history"])
+def test_a_checkpoint_it_cannot_resume_is_trained_over(tmp_path, blocks_dir, params, capsys, damage):
+    """A torn ``last.ckpt`` or one of an older version (no per-epoch history) is not resumed:
+    the run says so and trains from epoch 0, to the uninterrupted run's files."""
+    cache = tmp_path / "cache"
+    full = train_variant(params, "rnn", blocks_dir, tmp_path / "full", seed=0, cache_dir=cache)
+    with pytest.raises(RuntimeError, match="killed"):
+        train_variant(params, "rnn", blocks_dir, tmp_path / "part", seed=0, callbacks=[Kill(2)], cache_dir=cache)
+    last = next(cache.rglob("last.ckpt"))
+    if damage == "torn":
+        last.write_bytes(last.read_bytes()[:1000])
+    else:
+        ckpt = torch.load(last, weights_only=False)
+        del ckpt["history"]
+        torch.save(ckpt, last)
+    capsys.readouterr()
+    again = train_variant(params, "rnn", blocks_dir, tmp_path / "part", seed=0, cache_dir=cache)
+    assert not again["resumed"] and again["curve"] == full["curve"]
+    assert "cannot resume" in capsys.readouterr().err
+    assert (tmp_path / "part" / "model.pt").read_bytes() == (tmp_path / "full" / "model.pt").read_bytes()
+
+
 def test_ensemble_resume_matches_uninterrupted(tmp_path, blocks_dir, params):
     """Two seeds trained together, killed mid-run and resumed: the same files as one run."""
     from pipeline.models.train import train_group

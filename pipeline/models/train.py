@@ -227,6 +227,22 @@ def make_trainer(curriculum: Curriculum, callbacks: Sequence[pl.Callback] = (),
     )
 
 
+def resumable(last: Path, members: int) -> bool:
+    """Whether ``last`` is a checkpoint this code resumes: it loads, and it holds the
+    module's history of ``members`` members (a checkpoint of an older version does not).
+    If not, it is deleted with a warning on stderr and the run starts from epoch 0."""
+    try:
+        history = torch.load(last, map_location="cpu", weights_only=False).get("history")
+        reason = None if isinstance(history, list) and len(history) == members else "no per-epoch history"
+    except Exception as exc:  # a torn or foreign file: any unpickling error
+        reason = f"unreadable ({type(exc).__name__}: {exc})"
+    if reason is None:
+        return True
+    print(f"{last}: cannot resume from it, {reason}; training from epoch 0", file=sys.stderr)
+    last.unlink()
+    return False
+
+
 def _check_inputs(params: Params, name: str, blocks_dir: Path) -> None:
     if name not in params.models:
         raise KeyError(f"models.{name}: no such model variant (have {', '.join(params.models)})")
@@ -337,7 +353,7 @@ def train_group(
     if not resume and ckpt_dir.exists():
         shutil.rmtree(ckpt_dir)
     last = ckpt_dir / "last.ckpt"
-    resumed = resume and last.exists()
+    resumed = resume and last.exists() and resumable(last, len(seeds))
     run_lives = [ckpt_dir / "live" / f"seed{s}" for s in seeds]
 
     start = time.perf_counter()
