@@ -40,3 +40,36 @@ def test_sample_size_within_ranges():
         vals = [s[key] for s in sizes]
         assert lo <= min(vals) and max(vals) <= hi and max(vals) > min(vals)
     assert sample_size(cls, np.random.default_rng(3)) == sample_size(cls, np.random.default_rng(3))
+
+
+def test_tracking_table_runs_the_mpc_objects_at_the_class_gains(capsys):
+    """``tracking``: one row per class over plan_trials' objects, from the trials themselves."""
+    from pipeline.data.tracking import run_tracking_trial
+    from pipeline.evaluation.closed_loop import plan_trials
+
+    over = ["mpc.trials_per_class=2"]
+    argv = ["tracking", "--object", "cake", "--object", "lemon", "--timeout", "0.3"]
+    assert main([*argv, "--json", *(a for o in over for a in ("--set", o))]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert list(summary) == ["cake", "lemon"]
+    params = load_params(PROJECT_ROOT, overrides=over)
+    for name, row in summary.items():
+        metas = [run_tracking_trial(params, name, params.classes[name].gains.cls, s.size, s.seed, timeout_s=0.3).meta
+                 for s in plan_trials(params, [name])]
+        assert row["trials"] == 2 and row["successes"] == 0 and row["time_to_board_s"] is None  # 0.3 s: no cut
+        assert row["peak_force_z_n"] == [min(m["peak_force_z_n"] for m in metas),
+                                         max(m["peak_force_z_n"] for m in metas)]
+        assert row["max_torque_ratio"] == max(m["max_torque_ratio"] for m in metas)
+    assert main([*argv, "--set", over[0]]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].startswith("| class | success |") and [r.split(" | ")[1] for r in table[2:]] == ["0/2", "0/2"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["tracking", "--object", "durian"], "classes.durian"),
+    (["tracking", "--timeout", "0"], "--timeout"),
+])
+def test_tracking_bad_input_is_one_message_exit_2(capsys, argv, message):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err

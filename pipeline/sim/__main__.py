@@ -1,8 +1,12 @@
 """``python -m pipeline.sim trial --object CLASS [--no-saw] [--seed N] [--set key=value ...] [--gui] [--render FILE.gif]``
 ``python -m pipeline.sim replay TRIAL.npz [--object CLASS] [--json] [--plot out.png] [--set key=value ...]``
 
+``python -m pipeline.sim tracking [--object CLASS ...] [--no-saw] [--timeout S] [--json] [--set key=value ...]``
+
 ``trial`` runs one tracking trial with the class's gains on a sampled object and prints one
 JSON object (outcome, time to the board, peak force, mean descent, max torque ratio, ...).
+``tracking`` runs the tracking controller at each class's own gains on the closed loop's
+objects (``mpc.trials_per_class`` per class) and prints docs/materials.md's table (or JSON).
 ``replay`` drives the simulated knife with a real recording's f_r(t) and Ka
 (pipeline/data/replay.py) and prints one JSON object ``{real, sim, rmse_p_z_mm, rmse_f_z_n}``.
 """
@@ -31,6 +35,13 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--gui", action="store_true", help="show the pybullet GUI")
     t.add_argument("--render", metavar="FILE.gif", help="write an animated GIF (CPU renderer, a frame every 0.1 s)")
     t.add_argument("--root", default=str(PROJECT_ROOT), help="project root holding params.yaml")
+    k = sub.add_parser("tracking", help="the tracking controller at each class's gains on the MPC's objects")
+    k.add_argument("--object", action="append", metavar="CLASS", help="a class (repeatable; default: every class)")
+    k.add_argument("--no-saw", action="store_true", help="descend without sawing")
+    k.add_argument("--timeout", type=float, default=60.0, metavar="S", help="simulated seconds per trial (default 60)")
+    k.add_argument("--json", action="store_true", help="print the per-class summary as JSON instead of the table")
+    k.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="params override (repeatable)")
+    k.add_argument("--root", default=str(PROJECT_ROOT), help="project root holding params.yaml")
     r = sub.add_parser("replay", help="replay a real recording's f_r(t) and Ka in the simulator")
     r.add_argument("trial_file", metavar="TRIAL.npz", help="a trial imported with python -m pipeline.recordings import")
     r.add_argument("--object", help="class to simulate (default: the recording's class)")
@@ -73,6 +84,21 @@ def _replay(args: argparse.Namespace, params) -> int:
     return 0
 
 
+def _tracking(args: argparse.Namespace, params) -> int:
+    from pipeline.evaluation.class_gains import class_gain_summary, markdown_table
+
+    unknown = [c for c in args.object or [] if c not in params.classes]
+    if unknown:
+        print(f"error: classes.{unknown[0]}: no such class (have {', '.join(params.classes)})", file=sys.stderr)
+        return 2
+    if not args.timeout > 0:
+        print(f"error: --timeout {args.timeout}: must be > 0 simulated seconds", file=sys.stderr)
+        return 2
+    summary = class_gain_summary(params, args.object, saw=not args.no_saw, timeout_s=args.timeout)
+    print(json.dumps(summary, sort_keys=True) if args.json else markdown_table(summary), end="\n" if args.json else "")
+    return 0
+
+
 @cli
 def main(argv: Optional[List[str]] = None) -> int:
     args = _parser().parse_args(argv)
@@ -83,6 +109,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     if args.command == "replay":
         return _replay(args, params)
+    if args.command == "tracking":
+        return _tracking(args, params)
     if args.object not in params.classes:
         print(f"error: classes.{args.object}: no such class (have {', '.join(params.classes)})", file=sys.stderr)
         return 2
