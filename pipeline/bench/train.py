@@ -30,7 +30,7 @@ import multiprocessing
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Callable, Dict, List
+from typing import Any, Callable, Dict, List, Optional
 
 import lightning.pytorch as pl
 import numpy as np
@@ -68,20 +68,28 @@ def _write_split(path: Path, n_blocks: int, n_trials: int, M: int, rng: np.rando
 
 
 class _InterleavedTimer(pl.Callback):
-    """Times each Lightning epoch (validation runs before ``on_train_epoch_end``) and right
-    after it one plain-loop epoch, so each pair sees the same machine load."""
+    """Times each Lightning epoch, from its start to the next one's (or the end of training):
+    the steps, validation, the checkpoint saved at the epoch's end and the loggers' writes.
+    Right after it, one plain-loop epoch, so each pair sees the same machine load."""
 
     def __init__(self, plain_epoch: Callable[[int], float]) -> None:
         self.plain_epoch = plain_epoch
         self.lightning_s: List[float] = []
         self.plain_s: List[float] = []
+        self._t: Optional[float] = None
+
+    def _epoch_done(self, epoch: int) -> None:
+        if self._t is not None:
+            self.lightning_s.append(time.perf_counter() - self._t)
+            self.plain_s.append(self.plain_epoch(epoch))
 
     def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._epoch_done(trainer.current_epoch - 1)
         self._t = time.perf_counter()
 
-    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self.lightning_s.append(time.perf_counter() - self._t)
-        self.plain_s.append(self.plain_epoch(trainer.current_epoch))
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._epoch_done(trainer.current_epoch - 1)
+        self._t = None
 
 
 def _plain_loop(model, opt, train_loader, val_loader) -> Callable[[int], float]:
