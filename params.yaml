@@ -36,7 +36,9 @@ collect:
   seed: 0
   test_ka: [0.002, 0.003, 0.005]   # test split: test_repetitions x these Ka values per class
   workers: 2                 # processes running a class's trials (pipeline/parallel.py); outputs do not depend on it
-  gain_mix: {object: 0.4, class: 0.4, general: 0.2}
+  # train/val tracking trials' gains: object-tuned, class, general (the paper's three), and ka_range: the class
+  # gains at a Ka drawn log-uniform over test_ka's range, so that no test Ka lies outside the training gains
+  gain_mix: {object: 0.3, class: 0.3, general: 0.2, ka_range: 0.2}
   # exploration trials (f_r on Y/Z held per block inside mpc.sampling, X held by mpc.kp_x: the MPC's
   # regime) added per class and split, as a fraction of its tracking trials (round half up)
   exploration: {train: 2.0, val: 2.0, test: 1.0}   # short trials (the knife moves fast): 2 per tracking trial ~ 25 % of the train blocks

@@ -1,7 +1,8 @@
-# The paper's protocol: tracking-controller data only, the full schedule's last weights
-# (no best-validation selection). The hyper-parameter table in params.yaml is the paper's.
+# The paper's protocol: tracking-controller data only with its three kinds of gains, the
+# full schedule's last weights (no best-validation selection). The hyper-parameter table in params.yaml is the paper's.
 collect:
   exploration: {train: 0.0, val: 0.0, test: 0.0}
+  gain_mix: {object: 0.4, class: 0.4, general: 0.2, ka_range: 0.0}   # the paper's three kinds of gains
 train:
   pairing: paper
   early_stopping: false

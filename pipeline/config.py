@@ -156,7 +156,8 @@ class CollectConfig:
     seed: int = _f(0, ge=0)
     test_ka: List[float] = _f(factory=lambda: [0.002, 0.003, 0.005], gt=0)
     general_gains: GainSet = field(default_factory=lambda: GainSet(ka=[0.003, 0.003, 0.003]))
-    # fraction of train/val trials that use object-tuned, class and general gains
+    # fraction of train/val tracking trials that use object-tuned, class, general gains or
+    # (ka_range) the class gains at a Ka log-uniform over test_ka's range (pipeline/data/collect.py)
     gain_mix: Dict[str, float] = _f(
         factory=lambda: {"object": 0.4, "class": 0.4, "general": 0.2}
     )
@@ -435,8 +436,8 @@ def _check_rules(p: Params) -> None:
         if split_totals(p)["train"] == 0:
             raise ParamsError("classes.*.trials.train: add up to 0; nothing to train on")
     mix = p.collect.gain_mix
-    if set(mix) != {"object", "class", "general"}:
-        raise ParamsError("collect.gain_mix: needs exactly the keys object, class, general")
+    if not mix or not set(mix) <= {"object", "class", "general", "ka_range"}:
+        raise ParamsError(f"collect.gain_mix: keys must be among object, class, general, ka_range; got {sorted(mix)}")
     if any(v < 0 for v in mix.values()) or abs(sum(mix.values()) - 1.0) > 1e-6:
         raise ParamsError(f"collect.gain_mix: fractions must be >= 0 and add up to 1, got {dict(mix)}")
     if not set(p.collect.exploration) <= {"train", "val", "test"}:

@@ -4,7 +4,7 @@ import dataclasses
 
 import pytest
 
-from pipeline.config import PROJECT_ROOT, load_params
+from pipeline.config import PROJECT_ROOT, ParamsError, load_params
 from pipeline.data.collect import allocate, collect_class, plan_class_trials
 from pipeline.data.trial import load_trial, trial_paths
 
@@ -27,9 +27,19 @@ def test_default_plan_matches_design_split_sizes():
     # test trials use the class gains at each test Ka
     kas = sorted({s.gains.ka[0] for s in test})
     assert kas == sorted(p.collect.test_ka)
-    # all three gain sources appear in the training data
-    assert {s.gain_source for specs in plans.values() for s in specs if s.split == "train" and s.regime == "tracking"} == {
-        "object", "class", "general"}
+    # all four gain sources appear in the training data
+    train = [s for specs in plans.values() for s in specs if s.split == "train" and s.regime == "tracking"]
+    assert {s.gain_source for s in train} == {"object", "class", "general", "ka_range"}
+    # ka_range: the class gains at one Ka inside the test range, so no test Ka is far outside training
+    in_range = [s for s in train if s.gain_source == "ka_range"]
+    assert len(in_range) == len(seen_test) + 2  # one per seen class (7)
+    for s in in_range:
+        cls = p.classes[s.class_name].gains.cls
+        assert len(set(s.gains.ka)) == 1 and min(kas) <= s.gains.ka[0] <= max(kas)
+        assert s.gains.kp == cls.kp and s.gains.saw_amplitude == cls.saw_amplitude
+    assert len({s.gains.ka[0] for s in in_range}) == len(in_range)  # drawn per trial
+    train_ka = [s.gains.ka[1] for s in train]
+    assert min(train_ka) < 1.15 * min(kas) and max(train_ka) > max(kas)
 
 
 def test_exploration_trials_on_top_of_each_split():
@@ -50,6 +60,18 @@ def test_allocate_follows_the_mix():
     mix = {"object": 0.4, "class": 0.4, "general": 0.2}
     assert sorted(allocate(10, mix)) == ["class"] * 4 + ["general"] * 2 + ["object"] * 4
     assert allocate(0, mix) == []
+    four = {"object": 0.3, "class": 0.3, "general": 0.2, "ka_range": 0.2}
+    assert allocate(5, four) == ["object", "class", "general", "ka_range", "object"]
+    assert sorted(allocate(10, four)) == ["class"] * 3 + ["general"] * 2 + ["ka_range"] * 2 + ["object"] * 3
+
+
+def test_gain_mix_is_validated():
+    with pytest.raises(ParamsError, match="collect.gain_mix: keys must be among object, class, general, ka_range"):
+        load_params(PROJECT_ROOT, overrides=["collect.gain_mix.tuned=0.1"])
+    with pytest.raises(ParamsError, match="collect.gain_mix: fractions must be >= 0 and add up to 1"):
+        load_params(PROJECT_ROOT, overrides=["collect.gain_mix.ka_range=0.5"])
+    paper = load_params(PROJECT_ROOT, profiles=["paper"])
+    assert paper.collect.gain_mix == {"object": 0.4, "class": 0.4, "general": 0.2, "ka_range": 0.0}
 
 
 def test_one_class_plan_does_not_depend_on_other_classes():

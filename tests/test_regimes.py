@@ -28,7 +28,7 @@ def _contact(z: float) -> float:
     return 800.0 * max(0.0, 0.03 - z)  # N, pressing up once below 3 cm
 
 
-def _trial(regime: str, rng: np.random.Generator, n: int = 400) -> tuple:
+def _trial(regime: str, rng: np.random.Generator, n: int = 400, ka: float = KA) -> tuple:
     p = np.zeros((n, 3))
     f_s = np.zeros((n, 3))
     f_r = np.zeros((n, 3))
@@ -38,11 +38,11 @@ def _trial(regime: str, rng: np.random.Generator, n: int = 400) -> tuple:
         f_s[i] = (0.0, 0.0, _contact(p[i, 2]))
         if regime == "tracking":
             p_d = p[0] + V_D * i * DT
-            f_r[i] = (KP * (p[i] - p_d) - V_D) / KA
+            f_r[i] = (KP * (p[i] - p_d) - V_D) / ka
         else:
             f_r[i] = (0.0, *held[i // M])
         if i + 1 < n:
-            p[i + 1] = p[i] + KA * (f_s[i] - f_r[i]) * DT
+            p[i + 1] = p[i] + ka * (f_s[i] - f_r[i]) * DT
     return p, f_s, f_r
 
 
@@ -103,6 +103,43 @@ def test_evaluation_catches_a_leak(blocks):
             # ... on exploration data, where f_r is not feedback, it is worse than both baselines
             assert leak["exploration"][role][h] > 10 * law["exploration"][role][h]
             assert leak["exploration"][role][h] > cv["exploration"][role][h]
+
+
+def test_test_mse_per_trial_gain(tmp_path):
+    """``by_ka`` splits each (regime, role) cell by the trials' Ka: a law that assumes one
+    gain is exact on the trials run at it and off on the others, and the cells pooled over
+    the gains give the regime table's cell back."""
+    rng = np.random.default_rng(1)
+    params = load_params(PROJECT_ROOT, profiles=["test"])
+    for split, ka in (("train", KA), ("val", KA), ("test", KA), ("test", KA / 2)):
+        for regime in ("tracking", "exploration"):
+            p, f_s, f_r = _trial(regime, rng, ka=ka)
+            tid = f"{split}_{regime}_{ka:g}"
+            meta = {"trial_id": tid, "class": "banana", "role": "seen", "split": split, "regime": regime,
+                    "gains": {"ka": [ka] * 3}}
+            save_trial(Trial(t=np.arange(len(p)) * DT, p=p, f_s=f_s, f_r=f_r, p_d=np.full_like(p, np.nan),
+                             meta=meta), tmp_path / "trials" / "banana" / f"{tid}.npz")
+    preprocess(params, tmp_path / "trials", tmp_path / "blocks")
+    test = tmp_path / "blocks" / "test.npz"
+    norm = Normalizer.load(tmp_path / "blocks" / "stats.json")
+    law = ev.damping_law_predictor(norm, DT)
+
+    def one_gain(history, future_f_r, ka):  # the damping law, told every trial ran at KA
+        return law(history, future_f_r, torch.full_like(ka, KA))
+
+    right, wrong = ev.regime_table(law, test, norm, 5, 3, 64), ev.regime_table(one_gain, test, norm, 5, 3, 64)
+    for regime in ("tracking", "exploration"):
+        cells_right, cells_wrong = right["by_ka"][regime]["seen"], wrong["by_ka"][regime]["seen"]
+        assert sorted(cells_right) == [f"ka={KA / 2:g}", f"ka={KA:g}"] == sorted(right["by_ka"][regime]["total"])
+        assert right["by_ka"][regime]["unseen"] == {}
+        at, off = f"ka={KA:g}", f"ka={KA / 2:g}"
+        assert cells_wrong[at] == cells_right[at]  # the assumed gain is the trials' own
+        for h in ("h1", "h3"):
+            assert cells_wrong[off][h] > 10 * cells_right[off][h] + 1e-9
+        windows = BlockWindows(test, 5, 3, regimes=[regime])
+        n = {g: int((np.isclose(windows.ka[:, 1].numpy(), float(g[3:]))).sum()) for g in cells_right}
+        pooled = sum(cells_right[g]["h1"] * n[g] for g in n) / sum(n.values())
+        assert pooled == pytest.approx(right["xyz"][regime]["seen"]["h1"], rel=1e-9)
 
 
 def _hand_integrated(f_s: np.ndarray, f_r: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -2,8 +2,9 @@
 
 Per class (``classes.<name>.trials``): ``train`` and ``val`` trials whose gains are, in the
 proportions of ``collect.gain_mix``, tuned for the object (the class gains jittered per
-trial by ``gains.object_jitter``), for the class (``gains.cls``) or general
-(``collect.general_gains``); and ``test_repetitions`` x ``collect.test_ka`` test trials
+trial by ``gains.object_jitter``), for the class (``gains.cls``), general
+(``collect.general_gains``) or the class gains at a Ka drawn log-uniform over the test
+trials' range (``ka_range``: so that no test Ka lies outside the training gains); and ``test_repetitions`` x ``collect.test_ka`` test trials
 with the class gains at each Ka.  On top of these *tracking* trials, ``collect.exploration``
 adds to each split, per class, ``round(share x tracking trials of the split)`` exploration
 trials (:mod:`pipeline.data.exploration`: reference forces held per block inside the MPC's
@@ -29,7 +30,7 @@ from pipeline.data.trial import save_trial
 from pipeline.parallel import map_ordered
 from pipeline.seeding import stable_seed
 
-GAIN_SOURCES = ("object", "class", "general")
+GAIN_SOURCES = ("object", "class", "general", "ka_range")
 
 
 @dataclass
@@ -39,7 +40,7 @@ class TrialSpec:
     trial_id: str
     class_name: str
     split: str  # train | val | test
-    gain_source: str  # object | class | general (tracking) | exploration
+    gain_source: str  # object | class | general | ka_range (tracking) | exploration
     gains: Optional[GainSet]  # tracking gains; None for exploration trials
     seed: int
     regime: str = "tracking"  # tracking | exploration
@@ -98,6 +99,8 @@ def plan_class_trials(params: Params, class_name: str) -> List[TrialSpec]:
                 gains = _jitter(cls.gains.cls, cls.gains.object_jitter, rng)
             elif source == "class":
                 gains = dataclasses.replace(cls.gains.cls)
+            elif source == "ka_range":
+                gains = dataclasses.replace(cls.gains.cls, ka=[trial_ka(params, split, i, rng)] * 3)
             else:
                 gains = dataclasses.replace(params.collect.general_gains)
             specs.append(TrialSpec(f"{split}_{i:03d}", class_name, split, source, gains, seed))

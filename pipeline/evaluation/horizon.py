@@ -32,6 +32,10 @@ Error definition (``horizon_error: per block`` in every metrics file):
 * ``test_mse_mm2.<regime>.<role>.h1`` / ``.h<H>``: on the same windows of ``L + H`` blocks
   (``H = evaluate.test_horizon``), the first predicted block alone / the mean over the H
   blocks; ``test_mse_z_mm2`` the same on the Z entries alone (M per block).
+* ``test_mse_by_ka_mm2.<regime>.<role>.ka=<Ka>.h1`` / ``.h<H>``: the same (all axes), for
+  the windows of the trials run at each admittance gain (the test split's ``collect.test_ka``;
+  a trial's Y gain, 3 significant digits).  It shows whether a model generalizes over the
+  gain, which the damping law is given.
 """
 
 from __future__ import annotations
@@ -61,6 +65,7 @@ from pipeline.models.rollout import rollout  # the one multi-step prediction
 
 # m^2 -> mm^2
 MM2_PER_M2 = 1.0e6
+MAX_KA_GROUPS = 12  # test_mse_by_ka_mm2 is left out when the split has more distinct gains
 UNIT = "mm^2"
 BASELINES = ("const_velocity", "damping_law", "damping_law_lagged", "damping_law_identified")
 ROLES = ("seen", "unseen")
@@ -259,11 +264,13 @@ def regime_table(
     horizon: int,
     batch_size: int,
 ) -> Dict[str, dict]:
-    """Test MSE per regime, role and horizon, all axes and Z alone.
+    """Test MSE per regime, role and horizon, all axes and Z alone, and per trial gain.
 
-    Returns ``{"xyz": T, "z": T}`` with ``T[regime][role] = {"h1": .., "h<H>": ..}`` (mm^2;
-    regime ``tracking`` | ``exploration``, role ``seen`` | ``unseen`` | ``total``; None
-    without a window), on the windows of ``L + horizon`` blocks (see the module docstring)."""
+    Returns ``{"xyz": T, "z": T, "by_ka": K}`` with ``T[regime][role] = {"h1": .., "h<H>": ..}``
+    (mm^2; regime ``tracking`` | ``exploration``, role ``seen`` | ``unseen`` | ``total``; None
+    without a window), on the windows of ``L + horizon`` blocks (see the module docstring);
+    ``K[regime][role]["ka=<Ka>"]`` the same on all axes for the windows of each trial Ka
+    (``{}`` without Ka or with more than ``MAX_KA_GROUPS`` of them)."""
     windows = _windows(split_npz, history, horizon)
     roles = _window_roles(windows)
     regimes = windows.regime
@@ -283,7 +290,28 @@ def regime_table(
                 table[regime][role] = {"h1": float(err[mask, 0].mean() / entries),
                                        f"h{horizon}": float(err[mask].mean() / entries)}
         out[name] = table
+    out["by_ka"] = _gain_table(per_axes["xyz"][0] / per_axes["xyz"][1], windows, roles, horizon)
     return out
+
+
+def _gain_table(err: np.ndarray, windows: BlockWindows, roles: np.ndarray, horizon: int) -> Dict[str, dict]:
+    """``{regime: {role: {"ka=<Ka>": {"h1", "h<H>"}}}}`` from the ``NW x H`` per-entry errors."""
+    ka = windows.ka[:, 1].numpy()  # one gain per trial (the Y axis', the sawing direction)
+    rounded = np.array([float(f"{k:.3g}") if np.isfinite(k) else np.nan for k in ka])
+    gains = np.unique(rounded[np.isfinite(rounded)])
+    if not len(gains) or len(gains) > MAX_KA_GROUPS:
+        return {}
+    table: Dict[str, dict] = {}
+    for regime in REGIMES:
+        table[regime] = {}
+        for role in ROLES + ("total",):
+            cells = {}
+            for g in gains:
+                mask = (windows.regime == regime) & (rounded == g) & ((roles == role) if role != "total" else True)
+                if np.any(mask):
+                    cells[f"ka={g:g}"] = {"h1": float(err[mask, 0].mean()), f"h{horizon}": float(err[mask].mean())}
+            table[regime][role] = cells
+    return table
 
 
 test_mse.__test__ = False  # type: ignore[attr-defined]  # not a pytest test despite its name
@@ -374,8 +402,12 @@ def summarize(
     if per_seed_tables:
         tables_mean, tables_std = _nested_mean_std([per_seed_tables[s] for s in seeds])
         metrics["test_mse_mm2"], metrics["test_mse_z_mm2"] = tables_mean["xyz"], tables_mean["z"]
+        if tables_mean.get("by_ka"):
+            metrics["test_mse_by_ka_mm2"] = tables_mean["by_ka"]
         if several:
             metrics["test_mse_mm2_std"], metrics["test_mse_z_mm2_std"] = tables_std["xyz"], tables_std["z"]
+            if tables_mean.get("by_ka"):
+                metrics["test_mse_by_ka_mm2_std"] = tables_std["by_ka"]
     if per_seed_ranking:
         rank_mean, rank_std = _nested_mean_std([per_seed_ranking[s] for s in seeds])
         metrics["ranking_spearman"] = rank_mean

@@ -356,6 +356,7 @@ def _prediction_section(run: RunFiles) -> List[str]:
               f"fitted on {int(lag['fit_windows'])} training windows." if lag is not None
               else f"metrics/velocity_lag.json: {NOT_RUN}", ""]
     lines += _regime_tables(run, h)
+    lines += _gain_table(run)
     lines += _ranking_table(run)
     lines += _prediction_targets_section(run)
     return lines
@@ -390,6 +391,26 @@ def _regime_tables(run: RunFiles, h: int) -> List[str]:
                   "so its tracking columns measure a leak, not the dynamics: judge it on the exploration "
                   "columns.", ""]
     return lines
+
+
+def _gain_table(run: RunFiles) -> List[str]:
+    """Tracking, seen classes, h1, per trial gain of the test split (``test_mse_by_ka_mm2``)."""
+    rows_v = [v for v in _eval_rows(run) if v.evaluate is not None and v.evaluate.get("test_mse_by_ka_mm2")]
+    if not rows_v:
+        return []
+    def cells(v: Variant, which: str) -> Dict[str, Any]:
+        return ((v.evaluate.get(which) or {}).get("tracking") or {}).get("seen") or {}
+    gains = sorted({g for v in rows_v for g in cells(v, "test_mse_by_ka_mm2")}, key=lambda g: float(g.split("=")[1]))
+    if not gains:
+        return []
+    lines = ["Per trial gain Ka (tracking, seen classes, h1, mm^2): the test trials run the class "
+             "gains at each `collect.test_ka`; the damping laws are given the trial's Ka, a learned "
+             "model has to infer it from the history.", ""]
+    rows = []
+    for v in rows_v:
+        t, sd = cells(v, "test_mse_by_ka_mm2"), cells(v, "test_mse_by_ka_mm2_std")
+        rows.append([v.label] + [fmt_mean_std((t.get(g) or {}).get("h1"), (sd.get(g) or {}).get("h1")) for g in gains])
+    return lines + table(["Model"] + [g.replace("ka=", "Ka = ") for g in gains], rows) + [""]
 
 
 def _ranking_table(run: RunFiles) -> List[str]:
