@@ -363,3 +363,21 @@ def test_prediction_targets_are_computed_from_the_files(tmp_path, params):
     assert verdicts("lstm_next")[0] is False and len(verdicts("lstm_next")) == 3 and len(verdicts("lstm")) == 2
     md = rp.write_report(params, tmp_path, "reports").read_text()
     assert "### Targets (issue #12)" in md and "exploration/seen/h1 vs Damping law" in md
+    # a next-pairing variant's growth is judged on its exploration windows: a dip on the tracking
+    # ones (its leak) does not count, a dip on the exploration ones does
+    path = tmp_path / "metrics" / "evaluate" / "lstm_next.json"
+    m = json.loads(path.read_text())
+    m["val_mse_by_horizon_mm2"] = [0.03, 0.02, 0.04]
+    m["val_mse_by_regime_mm2"] = {"tracking": [0.05, 0.03, 0.06], "exploration": [0.01, 0.02, 0.03]}
+    _write(path, json.dumps(m))
+    growth = [c for c in rp.prediction_target_checks(rp.load_run(params, tmp_path))
+              if c["model"] == "LSTM-next" and c["target"].startswith("validation MSE grows")]
+    assert [c["met"] for c in growth] == [True] and "(exploration windows)" in growth[0]["target"]
+    claims = {claim: ok for claim, ok, _ in rp.claim_checks(rp.load_run(params, tmp_path))}
+    m["val_mse_by_regime_mm2"]["exploration"] = [0.02, 0.01, 0.03]
+    _write(path, json.dumps(m))
+    assert [c["met"] for c in rp.prediction_target_checks(rp.load_run(params, tmp_path))
+            if c["model"] == "LSTM-next" and c["target"].startswith("validation MSE grows")] == [False]
+    dips = {claim: text for claim, _, text in rp.claim_checks(rp.load_run(params, tmp_path))}
+    assert "LSTM-next (exploration) h1" in dips["The validation error grows with the horizon (Fig. 3)"]
+    assert claims["The validation error grows with the horizon (Fig. 3)"] is not None

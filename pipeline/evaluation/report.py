@@ -775,6 +775,16 @@ def _dips(curve: Optional[Sequence[float]]) -> List[str]:
     return [f"h{i + 1} {fmt(c[i])} > h{i + 2} {fmt(c[i + 1])}" for i in range(len(c) - 1) if c[i + 1] < c[i]]
 
 
+def _growth_curve(v: Variant) -> Tuple[Optional[Sequence[float]], str]:
+    """The validation MSE-vs-horizon curve a variant's growth is judged on, and which windows
+    it covers ("" = all): a ``next``-pairing variant's on the exploration windows alone, as its
+    other targets, since on tracking windows its force input is the feedback of its target."""
+    ev = v.evaluate or {}
+    if v.pairing == "next" and (ev.get("val_mse_by_regime_mm2") or {}).get("exploration"):
+        return ev["val_mse_by_regime_mm2"]["exploration"], "exploration"
+    return ev.get("val_mse_by_horizon_mm2"), ""
+
+
 def best_by_validation(run: RunFiles) -> Optional[Variant]:
     """The learned variant of lowest validation MSE over the first ``test_horizon`` blocks
     (the validation split holds seen classes only: the unseen ones choose nothing)."""
@@ -811,14 +821,14 @@ def prediction_target_checks(run: RunFiles) -> List[Dict[str, Any]]:
             f"{len(cells) * len(bases) - len(lost)} of {len(cells) * len(bases)}" + (f"; short: {'; '.join(lost)}"
                                                                                   if lost else ""),
             (not lost) if cells and bases else None)
-        curve = v.evaluate.get("val_mse_by_horizon_mm2")
+        curve, judged_on = _growth_curve(v)
         dips = _dips(curve)
         # per regime too: a dip only in tracking is the feedback in the future f_r (block h-1's
         # f_r, an input from h = 2 on, carries p_{h-1})
         by_regime = v.evaluate.get("val_mse_by_regime_mm2") or {}
         regime_text = "; ".join(f"{r}: {', '.join(_dips(by_regime[r])) or 'monotone'}"
                                 for r in REGIMES if by_regime.get(r))
-        add("validation MSE grows with the horizon",
+        add("validation MSE grows with the horizon" + (f" ({judged_on} windows)" if judged_on else ""),
             f"{'; '.join(dips) or 'monotone'}" + (f" (per regime: {regime_text})" if regime_text else ""),
             None if not curve else not dips)
         if v.name not in ranked:  # asked of these two only; the ranking table shows every variant
@@ -872,8 +882,8 @@ def claim_checks(run: RunFiles) -> List[Tuple[str, Optional[bool], str]]:
     # Fig. 3: the error grows with the horizon
     dips = []
     for v in run.variants:
-        curve = (v.evaluate or {}).get("val_mse_by_horizon_mm2")
-        dips += [f"{v.label} {d}" for d in _dips(curve)]
+        curve, judged_on = _growth_curve(v)
+        dips += [f"{v.label}{f' ({judged_on})' if judged_on else ''} {d}" for d in _dips(curve)]
     out.append(("The validation error grows with the horizon (Fig. 3)",
                 None if not any((v.evaluate or {}).get("val_mse_by_horizon_mm2") for v in run.variants) else not dips,
                 "; ".join(dips) or "monotone for every variant"))
