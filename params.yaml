@@ -157,7 +157,7 @@ preprocess:
     sequence_blocks: 5
     max_points: 1000         # sequences embedded (deterministic subsample); t-SNE cost ~N log N
 
-models:                      # one train/evaluate/mpc stage per variant; the paper's hyper-parameters
+models:                      # one train/evaluate/mpc stage per variant; the paper's hyper-parameters but LSTM-lr-c's
   rnn:
     label: RNN
     arch: rnn
@@ -178,12 +178,12 @@ models:                      # one train/evaluate/mpc stage per variant; the pap
     lr: 1.0e-4
     weight_decay: 2.0e-4
     curriculum: true
-  lstm_lr_c:
-    label: LSTM-lr-c
+  lstm_lr_c:                 # lr, weight_decay, gamma: the Optuna study of docs/tuning.md (the paper's 1e-4, 3e-4, 0.5
+    label: LSTM-lr-c         # decay to 6.25e-6 for the last 20 epochs; conf/paper.yaml keeps them)
     arch: lstm
-    lr: 1.0e-4
-    weight_decay: 3.0e-4
-    gamma: 0.5
+    lr: 1.49e-3
+    weight_decay: 2.71e-5
+    gamma: 0.919
     curriculum: true
   lstm_dl:                   # beyond the paper: the damping law (Ka identified from the history) + the LSTM as a residual
     label: LSTM-DL

@@ -21,9 +21,13 @@ def test_default_params_are_valid():
     assert sum(c.trials.val for c in params.classes.values()) == 15
     test_seen = [n for n in seen if params.classes[n].trials.test_repetitions]
     assert len(test_seen) == 5
-    # the paper's hyper-parameter table
-    assert params.models["lstm_lr_c"].gamma == 0.5
+    # the paper's hyper-parameter table, but LSTM-lr-c's (the Optuna study of docs/tuning.md) ...
+    assert params.models["lstm_lr_c"].gamma == 0.919 and params.models["lstm_lr_c"].lr == 1.49e-3
     assert params.models["lstm"].lr == 2e-4
+    # ... whose paper row is the paper profile's
+    paper = load_params(PROJECT_ROOT, profiles=["paper"])
+    assert (paper.models["lstm_lr_c"].lr, paper.models["lstm_lr_c"].weight_decay, paper.models["lstm_lr_c"].gamma) == (
+        1e-4, 3e-4, 0.5)
     assert len(params.models["rnn"].stages) == 3
 
 

@@ -99,7 +99,12 @@ def test_variant_schedules_from_params():
     assert {lstm.phase_at(e).horizon for e in range(60)} == {5}
     assert [lstm_c.phase_at(e).horizon for e in (0, 9, 10, 39, 40, 59)] == [1, 1, 2, 4, 5, 5]
     assert {lstm_c.phase_at(e).lr for e in range(60)} == {p.models["lstm_c"].lr}
+    lr0, g = p.models["lstm_lr_c"].lr, p.models["lstm_lr_c"].gamma
     assert [lstm_lr_c.phase_at(e).lr for e in (0, 10, 20, 30, 40, 59)] == pytest.approx(
+        [lr0, lr0 * g, lr0 * g ** 2, lr0 * g ** 3, lr0 * g ** 4, lr0 * g ** 4])
+    paper = load_params(PROJECT_ROOT, profiles=["paper"])  # the paper's row: halved at each horizon change
+    paper_lr_c = Curriculum(phases_for(paper.models["lstm_lr_c"], paper.train))
+    assert [paper_lr_c.phase_at(e).lr for e in (0, 10, 20, 30, 40, 59)] == pytest.approx(
         [1e-4, 5e-5, 2.5e-5, 1.25e-5, 6.25e-6, 6.25e-6])
     rnn = Curriculum(phases_for(p.models["rnn"], tc))
     assert rnn.total_epochs == 60

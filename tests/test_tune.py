@@ -324,7 +324,7 @@ def test_apply_changes_only_the_tuned_values(project):
     after = (project / "params.yaml").read_text()
     # the whole file, byte for byte: the three values, nothing else (comments, order, flow style kept)
     lines = before.splitlines(keepends=True)
-    lr = lines.index("    lr: 1.0e-4\n", lines.index("  lstm_lr_c:\n"))
+    lr = lines.index("    lr: 1.49e-3\n", next(i for i, ln in enumerate(lines) if ln.startswith("  lstm_lr_c:")))
     stage = [i for i, ln in enumerate(lines) if ln.startswith("      - {lr: ")][1]  # rnn's 2nd stage
     c_v = next(i for i, ln in enumerate(lines) if ln.startswith("    c_v: "))
     expected = list(lines)
@@ -333,7 +333,7 @@ def test_apply_changes_only_the_tuned_values(project):
     expected[c_v] = "    c_v: 3.0e-06" + lines[c_v][len("    c_v: 1.0e-6"):]
     assert lines[stage].startswith("      - {lr: 1.0e-4, weight_decay: 5.0e-4, epochs: 20}")
     assert after == "".join(expected)
-    assert changed == ["models.lstm_lr_c.lr: 0.0001 -> 0.0002345", "models.rnn.stages.1.weight_decay: 0.0005 -> 1.0e-05",
+    assert changed == ["models.lstm_lr_c.lr: 0.00149 -> 0.0002345", "models.rnn.stages.1.weight_decay: 0.0005 -> 1.0e-05",
                        "mpc.cost.c_v: 1.0e-06 -> 3.0e-06"]
     p = load_params(project)
     assert p.models["lstm_lr_c"].lr == 2.345e-4 and p.models["rnn"].stages[1].weight_decay == 1e-05
