@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from pipeline.bench.repro import copy_project
-from pipeline.config import PROJECT_ROOT, write_profiled_params
+from pipeline.config import PROJECT_ROOT, load_params, write_profiled_params
 from pipeline.dvcgen import code_deps, code_files, is_current
 
 TARGET = "evaluate@lstm_lr_c"
@@ -106,6 +106,8 @@ def test_exp_run_compares_with_the_baseline(project):
     drawn = {v["filename"] for v in values}  # only lstm_lr_c ran
     assert drawn == {"lstm_lr_c/seed0/plots/metrics/train/loss.tsv", "lstm_lr_c/seed0/plots/metrics/val/loss.tsv"}
     assert len(values) == 2 * 2  # 2 epochs of the test profile, train and val
+    base = load_params(root).models["lstm_lr_c"].gamma  # the baseline commit's
+    assert base != 0.3
     _run([*dvc, "exp", "run", "-S", "models.lstm_lr_c.gamma=0.3", TARGET], root, env)
     exps = json.loads(_run([*dvc, "exp", "show", "--json"], root, env))
     runs = []
@@ -118,9 +120,9 @@ def test_exp_run_compares_with_the_baseline(project):
             test = metrics["metrics/evaluate/lstm_lr_c.json"]["data"]
             runs.append((gamma, live["val"]["loss_h"], test))
     gammas = sorted(r[0] for r in runs)
-    assert gammas == [0.3, 0.5], runs
+    assert gammas == sorted([0.3, base]), runs
     by_gamma = {g: (v, t) for g, v, t in runs}
-    assert by_gamma[0.3][0] != by_gamma[0.5][0]  # the experiment trained anew
+    assert by_gamma[0.3][0] != by_gamma[base][0]  # the experiment trained anew
     assert any(k.startswith("test_mse") for k in by_gamma[0.3][1]), by_gamma[0.3][1]
 
 
