@@ -159,7 +159,7 @@ class CollectConfig:
     # fraction of train/val tracking trials that use object-tuned, class, general gains or
     # (ka_range) the class gains at a Ka log-uniform over test_ka's range (pipeline/data/collect.py)
     gain_mix: Dict[str, float] = _f(
-        factory=lambda: {"object": 0.4, "class": 0.4, "general": 0.2}
+        factory=lambda: {"object": 0.3, "class": 0.3, "general": 0.2, "ka_range": 0.2}
     )
     # exploration trials (f_r held per block in the MPC's box) per split, as a fraction of the
     # split's tracking trials of each class (round half up; 0 = none), pipeline/data/exploration.py

@@ -59,7 +59,8 @@ def test_outputs_and_determinism(tmp_path, blocks_dir, params):
     rows = _curve(tmp_path / "a" / "curve.csv")
     assert tuple(rows[0]) == CURVE_COLUMNS
     assert [int(r["horizon"]) for r in rows] == [1, 2]
-    assert [float(r["lr"]) for r in rows] == pytest.approx([1e-4, 5e-5])
+    lr, gamma = params.models["lstm_lr_c"].lr, params.models["lstm_lr_c"].gamma
+    assert [float(r["lr"]) for r in rows] == pytest.approx([lr, lr * gamma], rel=1e-6)  # float32 as logged
     assert a["epochs"] == 2 and a["val_loss"] == pytest.approx(float(rows[-1]["val_loss_h"]))
     model, info = load_model(tmp_path / "a")
     assert (info["name"], info["label"], info["seed"], info["arch"], info["history_blocks"]) == (
