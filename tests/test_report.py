@@ -373,11 +373,11 @@ def test_prediction_targets_are_computed_from_the_files(tmp_path, params):
     growth = [c for c in rp.prediction_target_checks(rp.load_run(params, tmp_path))
               if c["model"] == "LSTM-next" and c["target"].startswith("validation MSE grows")]
     assert [c["met"] for c in growth] == [True] and "(exploration windows)" in growth[0]["target"]
-    claims = {claim: ok for claim, ok, _ in rp.claim_checks(rp.load_run(params, tmp_path))}
+    growth_claim = "The validation error grows with the horizon (Fig. 3)"
+    assert "LSTM-next" not in {c: t for c, _, t in rp.claim_checks(rp.load_run(params, tmp_path))}[growth_claim]
     m["val_mse_by_regime_mm2"]["exploration"] = [0.02, 0.01, 0.03]
     _write(path, json.dumps(m))
     assert [c["met"] for c in rp.prediction_target_checks(rp.load_run(params, tmp_path))
             if c["model"] == "LSTM-next" and c["target"].startswith("validation MSE grows")] == [False]
-    dips = {claim: text for claim, _, text in rp.claim_checks(rp.load_run(params, tmp_path))}
-    assert "LSTM-next (exploration) h1" in dips["The validation error grows with the horizon (Fig. 3)"]
-    assert claims["The validation error grows with the horizon (Fig. 3)"] is not None
+    checks = {claim: (ok, text) for claim, ok, text in rp.claim_checks(rp.load_run(params, tmp_path))}
+    assert checks[growth_claim][0] is False and "LSTM-next (exploration) h1" in checks[growth_claim][1]

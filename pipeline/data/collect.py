@@ -4,8 +4,8 @@ Per class (``classes.<name>.trials``): ``train`` and ``val`` trials whose gains 
 proportions of ``collect.gain_mix``, tuned for the object (the class gains jittered per
 trial by ``gains.object_jitter``), for the class (``gains.cls``), general
 (``collect.general_gains``) or the class gains at a Ka drawn log-uniform over the test
-trials' range (``ka_range``: so that no test Ka lies outside the training gains); and ``test_repetitions`` x ``collect.test_ka`` test trials
-with the class gains at each Ka.  On top of these *tracking* trials, ``collect.exploration``
+trials' range (``ka_range``: so that no test Ka lies outside the training gains); and
+``test_repetitions`` x ``collect.test_ka`` test trials with the class gains at each Ka.  On top of these *tracking* trials, ``collect.exploration``
 adds to each split, per class, ``round(share x tracking trials of the split)`` exploration
 trials (:mod:`pipeline.data.exploration`: reference forces held per block inside the MPC's
 sampling box, the regime the MPC plans in).  Every trial has its own seed (noise, size) derived from
