@@ -4,7 +4,12 @@ every weight gradient, for every fusable layout, with and without a prior, at H 
 H > 1) and the LSTM's inference fast path (pipeline/models/lstm.py: the MPC's decision, both
 pairings, a batch-1 and a batch-K history)."""
 
+import os
+import platform
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -97,6 +102,29 @@ def test_lstm_fast_path_cpp_equals_python_bit_for_bit(pairing, B, L, held, reado
     py = predict()
     for a, b in zip(cpp, py):
         assert torch.equal(a, b)
+
+
+@needs_compiler
+@pytest.mark.skipif(platform.machine() != "x86_64" or not torch.backends.mkl.is_available(),
+                    reason="lstm_cell.cpp reproduces ATen's kernels of x86-64 with MKL only")
+def test_the_cell_kernels_run_on_this_kind_of_machine():
+    """lstm_cell.cpp's one-loop cell updates pass their check against ATen here (else the C++
+    loops make ATen's calls: the same bits, but the tests above would not test the kernels)."""
+    assert native.extension().lstm_cell_exact()
+
+
+@needs_compiler
+@pytest.mark.skipif(platform.machine() != "x86_64", reason="ATEN_CPU_CAPABILITY's x86 levels")
+@pytest.mark.parametrize("capability", ["default", "avx2"])
+def test_the_cell_kernels_follow_a_lower_cpu_capability(capability):
+    """ATen rounds differently at another capability (DEFAULT: no FMA in addcmul and a scalar
+    sigmoid; AVX2: 16-float blocks): the bit-for-bit tests above pass there too."""
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "ATEN_CPU_CAPABILITY": capability}
+    run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(Path(__file__)),
+                          "-k", "bit_for_bit or run_on_this_kind"], cwd=root, env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
+    assert " passed" in run.stdout and "failed" not in run.stdout
 
 
 def test_disabled_by_the_environment(monkeypatch):

@@ -7,8 +7,13 @@ wavefront and the recursive steps: every MPC decision).
 Why: at the paper's sizes a training step or a decision is bound by the number of tensor
 operations, and from Python each costs the interpreter's and the binding's overhead on top
 of ATen's.  The C++ functions make the same ATen calls in the same order on the same
-tensors, so they give the same bits (``tests/test_native.py``) and no file depends on which
-path ran.  Without a compiler, or with ``CUTTING_DYNAMICS_NO_CPP=1``, the Python loops run.
+tensors, except the LSTM cell's elementwise update and its backward (``csrc/lstm_cell.cpp``:
+one loop each instead of about a dozen ATen calls, 703 -> 379 calls per training step),
+whose kernels reproduce ATen's own (SLEEF's exp in the sigmoid at the dispatched vector
+width, MKL VML's tanh, FMA in addcmul where ATen's kernels have it) and are checked against
+ATen once per process: where they differ (another CPU family, a torch without MKL) the ATen
+calls run.  So every path gives the same bits (``tests/test_native.py``) and no file depends
+on which ran.  Without a compiler, or with ``CUTTING_DYNAMICS_NO_CPP=1``, the Python loops run.
 
 The build lives in ``TORCH_EXTENSIONS_DIR`` (default ``~/.cache/torch_extensions``) under a
 name made from the sources' hash, compiled from a copy of them there: every clone and run
@@ -32,7 +37,7 @@ log = logging.getLogger(__name__)
 
 CODE_DEPS = ("csrc",)  # pipeline.dvcgen: the sources compiled here are code of every stage that imports this
 CSRC = Path(__file__).with_name("csrc")
-SOURCES = ("loops.h", "fused_rollout.cpp", "lstm_fast.cpp", "bindings.cpp")
+SOURCES = ("loops.h", "lstm_cell.cpp", "fused_rollout.cpp", "lstm_fast.cpp", "bindings.cpp")
 DISABLE_ENV = "CUTTING_DYNAMICS_NO_CPP"
 
 
@@ -88,7 +93,7 @@ def extension() -> Optional[ModuleType]:
         with open(root / f"{name}.flock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             (build / "lock").unlink(missing_ok=True)
-            return load(name=name, sources=sources, extra_cflags=["-O2"], build_directory=str(build),
+            return load(name=name, sources=sources, extra_cflags=["-O2", "-ffp-contract=off"], build_directory=str(build),
                         verbose=False)
     except Exception as exc:  # no compiler, no ninja, a read-only cache: the Python loops do the same
         first = str(exc).splitlines()[0] if str(exc) else ""

@@ -7,4 +7,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward", &backward, "pipeline.models.fused.Rollout.backward's arithmetic");
   m.def("lstm_wavefront", &lstm_wavefront, "pipeline.models.lstm.LSTMDynamics._wavefront");
   m.def("lstm_fast_steps", &lstm_fast_steps, "pipeline.models.lstm.LSTMDynamics.fast_steps");
+  m.def("lstm_cell_exact", &cell::exact, "whether lstm_cell.cpp's kernels give ATen's bits here (then they run)");
 }

@@ -4,8 +4,9 @@
 // Why: at the paper's sizes a training step is bound by the number of tensor operations,
 // and each one called from Python costs its interpreter and binding overhead on top of
 // ATen's.  These functions make the same ATen calls, in the same order and with the same
-// arguments, as Rollout.forward / Rollout.backward: the results are the same bits
-// (tests/test_native.py).  Any change here must be mirrored in fused.py, which stays the
+// arguments, as Rollout.forward / Rollout.backward, except the LSTM cells' elementwise
+// updates, which lstm_cell.cpp does in one loop each with ATen's rounding: the results are
+// the same bits (tests/test_native.py).  Any change here must be mirrored in fused.py, which stays the
 // reference (and the path used where no C++ compiler is available).
 #include "loops.h"
 
@@ -31,6 +32,7 @@ std::tuple<Tensor, std::shared_ptr<Saved>> forward(
   const int64_t H = future_f_r.size(2);
   const int64_t T = L + H - 1;
   const bool lstm = cell == "lstm";
+  const bool fast = lstm && history.scalar_type() == at::kFloat && cell::exact();
   std::vector<std::pair<Tensor, Tensor>> enc, dec;
   for (int64_t i = 0; i < ne; ++i) enc.emplace_back(weights[2 * i], weights[2 * i + 1].unsqueeze(2));
   for (int64_t i = 0; i < nd; ++i)
@@ -93,7 +95,14 @@ std::tuple<Tensor, std::shared_ptr<Saved>> forward(
         if (k > 0) s->cell_in[k].push_back(inp);
         pre = at::baddbmm(at::baddbmm(bias[k], w_ih[k], inp), w_hh[k], hs[k]);
       }
-      if (lstm) {
+      if (lstm && fast) {  // the same bits in one loop (lstm_cell.cpp)
+        s->c_prev[k].push_back(cs[k]);
+        Tensor c = at::empty_like(cs[k]), tc = at::empty_like(cs[k]), h = at::empty_like(cs[k]);
+        cell::forward(pre, cs[k], c, tc, h, n);
+        s->tanh_c[k].push_back(tc);
+        hs[k] = h;
+        cs[k] = c;
+      } else if (lstm) {
         s->c_prev[k].push_back(cs[k]);
         pre.slice(1, 0, 3 * n).sigmoid_();
         pre.slice(1, 3 * n).tanh_();
@@ -122,7 +131,7 @@ std::tuple<Tensor, std::shared_ptr<Saved>> forward(
     }
   }
   s->E = E; s->B = B; s->L = L; s->M = M; s->H = H; s->n = n;
-  s->ne = ne; s->layers = layers; s->nd = nd; s->lstm = lstm;
+  s->ne = ne; s->layers = layers; s->nd = nd; s->lstm = lstm; s->fast = fast;
   s->dp_cols = dp_cols;
   Tensor out = at::stack(preds, 1);  // E x H x 3M x B
   if (!target.has_value()) return {out, s};
@@ -194,7 +203,9 @@ TensorList backward(const std::shared_ptr<Saved>& sp, Tensor grad_preds, const T
     }
     for (int64_t k = layers - 1; k >= 0; --k) {
       Tensor d_pre;
-      if (lstm) {
+      if (lstm && s.fast) {  // the same bits in one loop (lstm_cell.cpp)
+        std::tie(d_pre, dc[k]) = cell::backward(dh[k], dc[k], o_dtc[k], coef_c[k], coef_h[k], forget[k], t, n);
+      } else if (lstm) {
         Tensor dck = at::addcmul(dc[k], dh[k], o_dtc[k].select(0, t));
         d_pre = at::empty({E, 4, n, B}, dck.options());
         Tensor d3 = d_pre.slice(1, 0, 3);

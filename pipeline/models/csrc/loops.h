@@ -17,6 +17,7 @@ struct Saved {
   int64_t E = 0, B = 0, L = 0, M = 0, H = 0, n = 0;
   int64_t ne = 0, layers = 0, nd = 0;
   bool lstm = true;
+  bool fast = false;  // the LSTM cells by lstm_cell.cpp's kernels
   TensorList enc_hist;  // the input, then each encoder layer's output (history steps)
   Tensor x_fed;         // the fed-back blocks' first-layer input without their Δp̂
   std::vector<TensorList> enc_fed, cell_in, h_prev, c_prev, acts, tanh_c, dec_io;
@@ -24,6 +25,27 @@ struct Saved {
   Tensor diff;  // prediction - target (loss mode)
   Tensor dp_cols;
 };
+
+// lstm_cell.cpp: the LSTM cell's elementwise update and its backward in one loop each, the
+// same bits as ATen's calls where exact() (checked once per process), float32 only.
+namespace cell {
+bool exact();
+// the update of P blocks of W columns: gates 4n x W each (rows i, f, o, g; block stride
+// g_stride; activated in place), c_prev n x W (column stride cp_col 1) or n x 1 (0), block
+// stride cp_stride; c, tc, h P x n x W contiguous (c may be c_prev, tc may be h)
+void update(float* gates, int64_t g_stride, const float* c_prev, int64_t cp_stride, int64_t cp_col, float* c,
+            float* tc, float* h, int64_t P, int64_t n, int64_t W);
+// training: pre E x 4n x B (rows i, f, o, g; activated in place), c_prev E x n x B; c, tc, h
+// E x n x B, all contiguous
+void forward(Tensor& pre, const Tensor& c_prev, Tensor& c, Tensor& tc, Tensor& h, int64_t n);
+// the MPC: gates 4n x K (rows i, f, o, g; activated in place), c_prev n x K or n x 1; c, h n x K
+void forward_columns(Tensor& gates, const Tensor& c_prev, Tensor& c, Tensor& h, int64_t n);
+// fused_rollout.cpp's backward at step t: (d pre E x 4n x B in nn.LSTM's (i, f, g, o) rows, dc
+// of step t - 1) from dh, dc (E x n x B) and step t of o_dtc, coef_h (T x E x n x B), coef_c
+// (T x E x 3 x n x B) and forget (T x E x n x B, rows contiguous)
+std::tuple<Tensor, Tensor> backward(const Tensor& dh, const Tensor& dc, const Tensor& o_dtc, const Tensor& coef_c,
+                                    const Tensor& coef_h, const Tensor& forget, int64_t t, int64_t n);
+}  // namespace cell
 
 // fused_rollout.cpp: pipeline.models.fused.Rollout's forward and backward.
 std::tuple<Tensor, std::shared_ptr<Saved>> forward(

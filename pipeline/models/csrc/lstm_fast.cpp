@@ -1,7 +1,8 @@
 // The LSTM's inference fast path in C++ (pipeline/models/lstm.py: LSTMDynamics._wavefront
 // and LSTMDynamics.fast_steps): the MPC encodes its history and rolls its candidates out
 // with these at every decision.  The same ATen calls in the same order as the Python
-// methods, on the same buffers: the same bits (tests/test_native.py).  Any change here
+// methods, on the same buffers, or lstm_cell.cpp's kernels for the cell updates: the same bits
+// (tests/test_native.py).  Any change here
 // must be mirrored in lstm.py, which stays the reference and the fallback.
 #include "loops.h"
 
@@ -15,6 +16,8 @@ void lstm_wavefront(const Tensor& a, int64_t n_blocks, const TensorList& w_ih, c
   TensorList blocks = at::addmm(b[0], w_ih[0], at::tanh(a)).tensor_split(n_blocks, 1);
   TensorList G = gates.unbind(0), Hs = h.unbind(0);
   c.zero_();  // the zero state: f c vanishes in every layer's first update
+  const bool fast = gates.scalar_type() == at::kFloat && gates.is_contiguous() && c.is_contiguous() &&
+                    h.is_contiguous() && cell::exact();
   for (int64_t s = 0; s < n_blocks + nl - 1; ++s) {
     const int64_t lo = std::max<int64_t>(0, s - n_blocks + 1), hi = std::min<int64_t>(s, nl - 1);
     for (int64_t layer = lo; layer <= hi; ++layer) {
@@ -26,6 +29,12 @@ void lstm_wavefront(const Tensor& a, int64_t n_blocks, const TensorList& w_ih, c
         at::addmm_out(G[layer], b[layer], w_ih[layer], Hs[layer - 1]);
         if (i) G[layer].addmm_(w_hh[layer], Hs[layer]);
       }
+    }
+    if (fast) {  // the same bits in one loop (lstm_cell.cpp)
+      float* hp = h.data_ptr<float>() + lo * n;
+      cell::update(gates.data_ptr<float>() + lo * 4 * n, 4 * n, c.data_ptr<float>() + lo * n, n, 1,
+                   c.data_ptr<float>() + lo * n, hp, hp, hi - lo + 1, n, 1);
+      continue;
     }
     Tensor g = gates.slice(0, lo, hi + 1), cc = c.slice(0, lo, hi + 1), hh = h.slice(0, lo, hi + 1);
     g.slice(1, 0, 3 * n).sigmoid_();
@@ -48,6 +57,7 @@ std::tuple<TensorList, TensorList> lstm_fast_steps(
   Tensor sig = gates_all.slice(0, 0, 3 * n), g_i = gates_all.slice(0, 0, n), g_f = gates_all.slice(0, n, 2 * n),
          g_o = gates_all.slice(0, 2 * n, 3 * n), g_g = gates_all.slice(0, 3 * n, 4 * n);
   Tensor gates = gates_all;
+  const bool fast = gates_all.scalar_type() == at::kFloat && gates_all.is_contiguous() && cell::exact();
   for (int64_t j = start; j < stop; ++j) {
     Tensor a = (j == start && first.has_value()) ? *first : at::addmm(held, w_fb, slots[j + in_off]);
     Tensor x = a.tanh_();
@@ -57,10 +67,21 @@ std::tuple<TensorList, TensorList> lstm_fast_steps(
       } else {  // a batch-1 state broadcast against the K columns of x
         at::addmm_out(gates, at::addmm(b[layer], w_hh[layer], hs[layer]), w_ih[layer], x);
       }
+      Tensor h_new;
+      const Tensor& cp = cs[layer];
+      if (fast && cp.is_contiguous() && (cp.size(1) == K || cp.size(1) == 1)) {  // one loop (lstm_cell.cpp)
+        Tensor c_new = at::empty({n, K}, gates_all.options());
+        h_new = layer == layers - 1 && outs[j + out_off].is_contiguous() ? outs[j + out_off] : at::empty_like(c_new);
+        cell::forward_columns(gates, cp, c_new, h_new, n);
+        if (layer == layers - 1 && !h_new.is_same(outs[j + out_off])) outs[j + out_off].copy_(h_new);
+        hs[layer] = h_new;
+        cs[layer] = c_new;
+        x = h_new;
+        continue;
+      }
       sig.sigmoid_();
       Tensor g = g_g.tanh_();
       Tensor c_new = at::mul(g_f, cs[layer]).addcmul_(g_i, g);
-      Tensor h_new;
       if (layer == layers - 1) {
         h_new = outs[j + out_off];
         at::tanh_out(h_new, c_new).mul_(g_o);
