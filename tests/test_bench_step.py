@@ -41,23 +41,33 @@ def test_the_step_flops_are_the_hand_count_for_every_member_and_window() -> None
 
 @pytest.mark.parametrize("arch", bench_step.ARCHS)
 def test_the_cpp_and_python_loops_dispatch_the_same_operators(arch: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The C++ loops make the Python loops' calls (pipeline/models/native.py), and the
-    stacked ensemble makes as many calls for E members and B windows as for one."""
+    """The C++ loops make the Python loops' calls (pipeline/models/native.py) when the LSTM
+    cells are ATen's calls too, and fewer with lstm_cell.cpp's kernels; the stacked ensemble
+    makes as many calls for E members and B windows as for one."""
     if native.extension() is None:
         pytest.skip("no C++ build on this machine")
     M = 10
     big = SeedEnsemble([build_model(arch, M) for _ in range(3)])
     small = SeedEnsemble([build_model(arch, M)])
-    cpp = bench_step.count_step(big, *bench_step._batch(3, 4, 5, 3, M, 0))
+    batch = bench_step._batch(3, 4, 5, 3, M, 0)
+    cpp = bench_step.count_step(big, *batch)
     cpp_small = bench_step.count_step(small, *bench_step._batch(1, 2, 5, 3, M, 0))
+    kernels = native.extension().lstm_cell_exact()
+    monkeypatch.setenv(native.NO_CELL_KERNELS_ENV, "1")
+    aten_cells = bench_step.count_step(big, *batch)
     monkeypatch.setenv(native.DISABLE_ENV, "1")
     native.extension.cache_clear()
     try:
-        python = bench_step.count_step(big, *bench_step._batch(3, 4, 5, 3, M, 0))
+        python = bench_step.count_step(big, *batch)
     finally:
         monkeypatch.delenv(native.DISABLE_ENV)
         native.extension.cache_clear()
-    assert cpp == python
+    assert aten_cells == python
+    assert cpp["flop"] == python["flop"]
+    if arch == "lstm" and kernels:
+        assert cpp["operator_calls"] < 0.7 * python["operator_calls"]
+    else:
+        assert cpp == python
     assert cpp_small["operator_calls"] == cpp["operator_calls"]
     assert cpp["flop"] == 6 * cpp_small["flop"]  # 3 members x 2 times the windows
 

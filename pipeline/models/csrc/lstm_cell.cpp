@@ -21,6 +21,7 @@
 #include <ATen/CPUGeneratorImpl.h>
 
 #include <cmath>
+#include <cstdlib>
 #include <string>
 
 extern "C" {
@@ -243,7 +244,10 @@ bool self_check() {
 
 bool exact() {
   static const bool ok = kernels_present() && self_check();
-  return ok;
+  if (!ok) return false;
+  // CUTTING_DYNAMICS_NO_CELL_KERNELS=1: ATen's calls instead (the same bits; to compare speeds)
+  const char* off = std::getenv("CUTTING_DYNAMICS_NO_CELL_KERNELS");
+  return off == nullptr || *off == '\0' || std::string(off) == "0";
 }
 
 void update(float* gates, int64_t g_stride, const float* cp, int64_t cp_stride, int64_t cp_col, float* c,
