@@ -21,12 +21,17 @@ What the step is made of, one member at ``B = train.batch_size``:
   (dispatch, setting up each elementwise loop, allocation);
 - per ``E``, a least-squares line over the batch sizes up to ``train.batch_size``:
   ``fixed_ms`` (per step, whatever the batch) and ``per_window_us`` (one more window in
-  each member's batch).
+  each member's batch);
+- for the LSTM, when ``csrc/lstm_cell.cpp``'s kernels run here, the same steps at
+  ``train.batch_size`` with them off (``CUTTING_DYNAMICS_NO_CELL_KERNELS``, ATen's calls for
+  the cells: the same bits), timed in turn with the rest: ``ms_per_step_aten_cells`` and
+  ``cell_kernels_speedup`` (that time over the kernels' time), per ``E``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from typing import Any, Callable, Dict, List, Sequence
 
@@ -84,6 +89,21 @@ def _stepper(ens: SeedEnsemble, history: torch.Tensor, future: torch.Tensor, ste
     for _ in range(3):
         ens.backward_losses(history, future)
     return _timer(lambda: ens.backward_losses(history, future), steps)
+
+
+def _without_cell_kernels(timed: Callable[[], float]) -> Callable[[], float]:
+    """``timed`` with lstm_cell.cpp's kernels off (the C++ loops read the switch at each rollout)."""
+    def run_once() -> float:
+        old = os.environ.get(native.NO_CELL_KERNELS_ENV)
+        os.environ[native.NO_CELL_KERNELS_ENV] = "1"
+        try:
+            return timed()
+        finally:
+            if old is None:
+                del os.environ[native.NO_CELL_KERNELS_ENV]
+            else:
+                os.environ[native.NO_CELL_KERNELS_ENV] = old
+    return run_once
 
 
 def fastest(cases: Dict[Any, Callable[[], float]], repeats: int) -> Dict[Any, float]:
@@ -155,6 +175,8 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     sizes = sorted(set(getattr(args, "batch_sizes", [8, 64, 256])) | {batch})
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    ext = native.extension()
+    kernels = ext is not None and bool(ext.lstm_cell_exact())
     try:
         counts: Dict[str, Dict[str, float]] = {}
         cases: Dict[Any, Callable[[], float]] = {"gemm": gemm_case(9 * M, 9 * M, L * batch)}
@@ -166,13 +188,16 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
                 ens = SeedEnsemble([build_model(arch, M) for _ in range(E)])
                 for B in sizes if E in members else [batch]:
                     cases[(arch, E, B)] = _stepper(ens, *_batch(E, B, L, H, M, B), steps)
+                if arch == "lstm" and kernels and E in members:
+                    cases[(arch, E, "aten_cells")] = _without_cell_kernels(
+                        _stepper(ens, *_batch(E, batch, L, H, M, batch), steps))
         best = fastest(cases, repeats)
     finally:
         torch.set_num_threads(threads)
     rate = 2.0 * (9 * M) ** 2 * L * batch / best["gemm"] / 1e9
     result: Dict[str, Any] = {
         "history_blocks": L, "horizon": H, "block_size": M, "batch_size": batch, "threads": 1,
-        "steps": steps, "repeats": repeats, "cpp_loops": native.extension() is not None,
+        "steps": steps, "repeats": repeats, "cpp_loops": ext is not None, "cell_kernels": kernels,
         "gemm_gflops": rate, "archs": {},
     }
     for arch in archs:
@@ -192,13 +217,17 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
             fixed, slope = _line(fit, [ms[B] for B in fit])
             per["members"][str(E)] = {"ms_per_step": {str(B): ms[B] for B in sizes},
                                       "fixed_ms": fixed, "per_window_us": 1e3 * slope}
+            if (arch, E, "aten_cells") in best:
+                aten = 1e3 * best[(arch, E, "aten_cells")]
+                per["members"][str(E)].update(ms_per_step_aten_cells=aten, cell_kernels_speedup=aten / ms[batch])
         result["archs"][arch] = per
     return result
 
 
 def describe(r: Dict[str, Any]) -> str:
     lines = [f"training step (fused forward + backward, L={r['history_blocks']}, H={r['horizon']}, "
-             f"M={r['block_size']}, 1 thread, {'C++' if r['cpp_loops'] else 'Python'} loops); "
+             f"M={r['block_size']}, 1 thread, {'C++' if r['cpp_loops'] else 'Python'} loops"
+             f"{', cell kernels' if r.get('cell_kernels') else ''}); "
              f"bmm of the largest product: {r['gemm_gflops']:.0f} GFLOP/s"]
     for arch, a in r["archs"].items():
         lines.append(f"  {arch}: {a['mflop_per_member_step']:.1f} MFLOP and {a['operator_calls']} operator calls per "
@@ -208,4 +237,7 @@ def describe(r: Dict[str, Any]) -> str:
             times = ", ".join(f"B={B} {m['ms_per_step'][B]:.2f}" for B in sorted(m["ms_per_step"], key=int))
             lines.append(f"    E={E}: {times} ms per step; fixed {m['fixed_ms']:.2f} ms + "
                          f"{m['per_window_us']:.1f} us per window")
+            if "cell_kernels_speedup" in m:
+                lines.append(f"      B={r['batch_size']} with ATen's calls for the cells: {m['ms_per_step_aten_cells']:.2f} ms "
+                             f"(the cell kernels: x{m['cell_kernels_speedup']:.2f})")
     return "\n".join(lines)

@@ -32,12 +32,12 @@ std::tuple<Tensor, std::shared_ptr<Saved>> forward(
   const int64_t H = future_f_r.size(2);
   const int64_t T = L + H - 1;
   const bool lstm = cell == "lstm";
-  const bool fast = lstm && history.scalar_type() == at::kFloat && cell::exact();
   std::vector<std::pair<Tensor, Tensor>> enc, dec;
   for (int64_t i = 0; i < ne; ++i) enc.emplace_back(weights[2 * i], weights[2 * i + 1].unsqueeze(2));
   for (int64_t i = 0; i < nd; ++i)
     dec.emplace_back(weights[2 * ne + 4 * layers + 2 * i], weights[2 * ne + 4 * layers + 2 * i + 1].unsqueeze(2));
   const int64_t n = weights[2 * ne + 1].size(-1);
+  const bool fast = lstm && history.scalar_type() == at::kFloat && cell::exact_for(E * 3 * n * B);
   TensorList w_ih, w_hh, bias;
   for (int64_t k = 0; k < layers; ++k) {
     const Tensor* c = &weights[2 * ne + 4 * k];

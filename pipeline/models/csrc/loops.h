@@ -30,6 +30,8 @@ struct Saved {
 // same bits as ATen's calls where exact() (checked once per process), float32 only.
 namespace cell {
 bool exact();
+// exact() for a cell update whose sigmoid covers sigmoid_numel floats, at this thread count
+bool exact_for(int64_t sigmoid_numel);
 // the update of P blocks of W columns: gates 4n x W each (rows i, f, o, g; block stride
 // g_stride; activated in place), c_prev n x W (column stride cp_col 1) or n x 1 (0), block
 // stride cp_stride; c, tc, h P x n x W contiguous (c may be c_prev, tc may be h)

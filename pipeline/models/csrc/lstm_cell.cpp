@@ -19,6 +19,7 @@
 #include <immintrin.h>
 
 #include <ATen/CPUGeneratorImpl.h>
+#include <ATen/Parallel.h>
 
 #include <cmath>
 #include <cstdlib>
@@ -241,6 +242,12 @@ bool self_check() {
 }
 
 }  // namespace
+
+bool exact_for(int64_t sigmoid_numel) {
+  // ATen splits an elementwise op over threads from GRAIN_SIZE elements on, at places that
+  // would move the sigmoid's scalar remainders: the kernels then leave it to ATen
+  return (sigmoid_numel < at::internal::GRAIN_SIZE || at::get_num_threads() == 1) && exact();
+}
 
 bool exact() {
   static const bool ok = kernels_present() && self_check();

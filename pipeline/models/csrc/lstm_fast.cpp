@@ -17,7 +17,7 @@ void lstm_wavefront(const Tensor& a, int64_t n_blocks, const TensorList& w_ih, c
   TensorList G = gates.unbind(0), Hs = h.unbind(0);
   c.zero_();  // the zero state: f c vanishes in every layer's first update
   const bool fast = gates.scalar_type() == at::kFloat && gates.is_contiguous() && c.is_contiguous() &&
-                    h.is_contiguous() && cell::exact();
+                    h.is_contiguous() && cell::exact_for(gates.numel());
   for (int64_t s = 0; s < n_blocks + nl - 1; ++s) {
     const int64_t lo = std::max<int64_t>(0, s - n_blocks + 1), hi = std::min<int64_t>(s, nl - 1);
     for (int64_t layer = lo; layer <= hi; ++layer) {
@@ -57,7 +57,7 @@ std::tuple<TensorList, TensorList> lstm_fast_steps(
   Tensor sig = gates_all.slice(0, 0, 3 * n), g_i = gates_all.slice(0, 0, n), g_f = gates_all.slice(0, n, 2 * n),
          g_o = gates_all.slice(0, 2 * n, 3 * n), g_g = gates_all.slice(0, 3 * n, 4 * n);
   Tensor gates = gates_all;
-  const bool fast = gates_all.scalar_type() == at::kFloat && gates_all.is_contiguous() && cell::exact();
+  const bool fast = gates_all.scalar_type() == at::kFloat && gates_all.is_contiguous() && cell::exact_for(3 * n * K);
   for (int64_t j = start; j < stop; ++j) {
     Tensor a = (j == start && first.has_value()) ? *first : at::addmm(held, w_fb, slots[j + in_off]);
     Tensor x = a.tanh_();
