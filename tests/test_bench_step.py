@@ -87,6 +87,12 @@ def test_bench_step_reports_every_size_asked_and_the_default_batch(capsys: pytes
         assert all(t > 0 for t in m["ms_per_step"].values()) and math.isfinite(m["fixed_ms"])
     assert a["ms_per_member_step"] == a["members"]["1"]["ms_per_step"][str(batch)]
     assert a["mflop_per_member_step"] > 0 and 0 < a["arithmetic_share"] and r["gemm_gflops"] > 0
+    assert r["cell_kernels"] == native.cell_kernels()
+    for m in a["members"].values():  # the A/B of the cell kernels, at the training's batch
+        if r["cell_kernels"]:
+            assert m["cell_kernels_speedup"] == pytest.approx(m["ms_per_step_aten_cells"] / m["ms_per_step"][str(batch)])
+        else:
+            assert "cell_kernels_speedup" not in m
 
 
 def test_bench_step_refuses_bad_sizes(capsys: pytest.CaptureFixture) -> None:

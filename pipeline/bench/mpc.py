@@ -17,7 +17,10 @@ same function, regrouped: :mod:`pipeline.models.rollout`); the peer calls the mo
 planner's decision time over pytorch_mppi's for the same ``K x H`` (< 1: ours is faster);
 ``decision_ms_*`` are for the configured planner (``mpc.planner``, the paper's shooting).
 The three are timed in turn, decision by decision, so a shared machine's load changes
-hit them alike (medians of ``--repeats``, a quarter of them at 1000 x 5).
+hit them alike (medians of ``--repeats``, a quarter of them at 1000 x 5).  Where
+``csrc/lstm_cell.cpp``'s kernels run, the configured planner's decision is also timed, in
+the same turns, with ATen's calls for the LSTM cells (``decision_ms_*_aten_cells``, the
+same bits) and ``cell_kernels_speedup_*`` is that time over the kernels' time.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from pipeline.mpc.controller import ModelScorer
 from pipeline.mpc.planner import make_planner
 from pipeline.data.blocks import FEATURES
 from pipeline.data.normalize import Normalizer
+from pipeline.models import native
 from pipeline.models.registry import build_model
 from pipeline.models.rollout import rollout
 
@@ -165,6 +169,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     model, norm, history = _setup(params, getattr(args, "arch", "lstm"))
     cpu = bool(getattr(args, "cpu_time", False))
     clock = time.thread_time if cpu else time.perf_counter
+    kernels = native.cell_kernels() and getattr(args, "arch", "lstm") == "lstm"
     result: Dict[str, Any] = {"threads": 1, "arch": getattr(args, "arch", "lstm"), "random_weights": True,
                               "clock": "thread_cpu" if cpu else "wall"}
     for K in (25, 1000):
@@ -185,6 +190,13 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
 
             key = f"decision_ms_{K}x{H}" if kind == params.mpc.planner else f"ours_mppi_ms_{K}x{H}"
             fns[key] = decide
+            if kind == params.mpc.planner and kernels:  # the same decision with ATen's calls for the cells
+
+                def decide_aten_cells(decide=decide) -> object:
+                    with native.aten_cells():
+                        return decide()
+
+                fns[f"decision_ms_{K}x{H}_aten_cells"] = decide_aten_cells
         scorer.set_decision(history, P_LAST, 0.0)
         result[f"peer_max_abs_diff_m_{K}x{H}"] = _check_peer(p, model, scorer, K, H)
         mppi, _ = _peer(p, model, scorer, K, H)
@@ -200,6 +212,10 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     result["ratio_to_pytorch_mppi"] = result["ours_mppi_ms_25x5"] / result["pytorch_mppi_ms_25x5"]
     result["ratio_to_pytorch_mppi_1000x5"] = result["ours_mppi_ms_1000x5"] / result["pytorch_mppi_ms_1000x5"]
     result["budget_ms"] = 1000.0 / params.sim.control_hz * params.preprocess.block_size
+    result["cell_kernels"] = kernels
+    for size in ("25x5", "1000x5"):
+        if f"decision_ms_{size}_aten_cells" in result:
+            result[f"cell_kernels_speedup_{size}"] = result[f"decision_ms_{size}_aten_cells"] / result[f"decision_ms_{size}"]
     return result
 
 
@@ -214,4 +230,6 @@ def describe(r: Dict[str, Any]) -> str:
         f"{r['ratio_to_pytorch_mppi_1000x5']:.2f} at 1000 x 5 (target <= 0.5)",
         f"  peer vs shared rollout, max |Δp|: {r['peer_max_abs_diff_m_25x5']:.2e} m; "
         f"real-time budget {r['budget_ms']:.0f} ms",
-    ])
+    ] + ([f"  with ATen's calls for the LSTM cells: 25 x 5 {r['decision_ms_25x5_aten_cells']:.3f} ms, 1000 x 5 "
+          f"{r['decision_ms_1000x5_aten_cells']:.3f} ms (the cell kernels: x{r['cell_kernels_speedup_25x5']:.2f}, "
+          f"x{r['cell_kernels_speedup_1000x5']:.2f})"] if "cell_kernels_speedup_25x5" in r else []))

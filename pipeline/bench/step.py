@@ -31,7 +31,6 @@ What the step is made of, one member at ``B = train.batch_size``:
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from typing import Any, Callable, Dict, List, Sequence
 
@@ -94,15 +93,8 @@ def _stepper(ens: SeedEnsemble, history: torch.Tensor, future: torch.Tensor, ste
 def _without_cell_kernels(timed: Callable[[], float]) -> Callable[[], float]:
     """``timed`` with lstm_cell.cpp's kernels off (the C++ loops read the switch at each rollout)."""
     def run_once() -> float:
-        old = os.environ.get(native.NO_CELL_KERNELS_ENV)
-        os.environ[native.NO_CELL_KERNELS_ENV] = "1"
-        try:
+        with native.aten_cells():
             return timed()
-        finally:
-            if old is None:
-                del os.environ[native.NO_CELL_KERNELS_ENV]
-            else:
-                os.environ[native.NO_CELL_KERNELS_ENV] = old
     return run_once
 
 
@@ -175,8 +167,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     sizes = sorted(set(getattr(args, "batch_sizes", [8, 64, 256])) | {batch})
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    ext = native.extension()
-    kernels = ext is not None and bool(ext.lstm_cell_exact())
+    kernels = native.cell_kernels()
     try:
         counts: Dict[str, Dict[str, float]] = {}
         cases: Dict[Any, Callable[[], float]] = {"gemm": gemm_case(9 * M, 9 * M, L * batch)}
@@ -197,7 +188,8 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     rate = 2.0 * (9 * M) ** 2 * L * batch / best["gemm"] / 1e9
     result: Dict[str, Any] = {
         "history_blocks": L, "horizon": H, "block_size": M, "batch_size": batch, "threads": 1,
-        "steps": steps, "repeats": repeats, "cpp_loops": ext is not None, "cell_kernels": kernels,
+        "steps": steps, "repeats": repeats, "cpp_loops": native.extension() is not None,
+        "cell_kernels": kernels,
         "gemm_gflops": rate, "archs": {},
     }
     for arch in archs:

@@ -23,6 +23,7 @@ directory with the same sources shares one build, and a changed source gets its 
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import functools
 import hashlib
@@ -32,7 +33,7 @@ import shutil
 import sys
 from pathlib import Path
 from types import ModuleType
-from typing import List, Optional
+from typing import Iterator, List, Optional
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +42,27 @@ CSRC = Path(__file__).with_name("csrc")
 SOURCES = ("loops.h", "lstm_cell.cpp", "fused_rollout.cpp", "lstm_fast.cpp", "bindings.cpp")
 DISABLE_ENV = "CUTTING_DYNAMICS_NO_CPP"
 NO_CELL_KERNELS_ENV = "CUTTING_DYNAMICS_NO_CELL_KERNELS"  # read by csrc/lstm_cell.cpp at each rollout
+
+
+@contextlib.contextmanager
+def aten_cells() -> Iterator[None]:
+    """Inside the block the C++ loops make ATen's calls for the LSTM cells instead of
+    ``csrc/lstm_cell.cpp``'s kernels (the same bits: the benchmarks' A/B of the kernels)."""
+    old = os.environ.get(NO_CELL_KERNELS_ENV)
+    os.environ[NO_CELL_KERNELS_ENV] = "1"
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ[NO_CELL_KERNELS_ENV]
+        else:
+            os.environ[NO_CELL_KERNELS_ENV] = old
+
+
+def cell_kernels() -> bool:
+    """Whether ``csrc/lstm_cell.cpp``'s kernels run here (built, and equal to ATen's bits)."""
+    ext = extension()
+    return ext is not None and bool(ext.lstm_cell_exact())
 
 
 def _ninja_on_path() -> None:
