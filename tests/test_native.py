@@ -177,3 +177,30 @@ def test_a_lock_left_by_a_killed_build_does_not_block(tmp_path, monkeypatch):
         assert all(os.path.exists(src) for src in calls[1]["sources"])  # the sources staged once, complete
     finally:
         native.extension.cache_clear()
+
+
+@needs_compiler
+def test_a_sigmoid_that_aten_splits_over_threads_stays_bit_for_bit(monkeypatch):
+    """From 32 768 floats on ATen splits a sigmoid over its threads, at places that move the
+    vector blocks' remainders: the C++ loops then make ATen's calls (lstm_cell.cpp,
+    exact_for), and a wide MPC decision on 4 threads is still the Python loops' bits."""
+    torch.manual_seed(4)
+    model = build_model("lstm", M).eval()
+    K, H = 1500, 3  # the gates' sigmoid: 3 x 9 x 1500 = 40 500 floats
+    g = torch.Generator().manual_seed(6)
+    history = torch.randn(1, 3, M, 9, generator=g)
+    future = torch.randn(K, H, M, 3, generator=g)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(4)
+    try:
+        def predict():
+            rollout_module._HISTORY = None
+            with torch.inference_mode():
+                return rollout(model, history, future).clone()
+
+        cpp = predict()
+        _python_only(monkeypatch)
+        py = predict()
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(cpp, py)
