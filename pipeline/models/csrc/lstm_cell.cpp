@@ -16,7 +16,18 @@
 // calls, as before.  The file is compiled with -ffp-contract=off: each rounding is written out.
 #include "loops.h"
 
+// x86-64 only: elsewhere (aarch64's torch has no MKL) capability() is kOther, exact() is
+// false, and the vector functions below are never reached (their portable stand-ins compile)
+#if !defined(CELL_X86)
+#if defined(__x86_64__)
+#define CELL_X86 1
+#else
+#define CELL_X86 0
+#endif
+#endif
+#if CELL_X86
 #include <immintrin.h>
+#endif
 
 #include <ATen/CPUGeneratorImpl.h>
 #include <ATen/Parallel.h>
@@ -29,8 +40,10 @@ extern "C" {
 // from libtorch_cpu (MKL VML and SLEEF, as ATen itself calls them); weak: absent in a torch
 // built without MKL, and then exact() is false
 void vmsTanh(int n, const float* a, float* r, long long mode) __attribute__((weak));
+#if CELL_X86
 __m256 Sleef_expf8_u10(__m256) __attribute__((weak));
 __m512 Sleef_expf16_u10(__m512) __attribute__((weak));
+#endif
 }
 
 namespace cell {
@@ -44,7 +57,7 @@ enum class Cap { kDefault, kAvx2, kAvx512, kOther };
 Cap capability() {
   static const Cap cap = [] {
     const std::string s = at::get_cpu_capability();
-#if defined(__x86_64__)
+#if CELL_X86
     if (s == "AVX512") return Cap::kAvx512;
     if (s == "AVX2") return Cap::kAvx2;
     if (s == "DEFAULT") return Cap::kDefault;
@@ -56,6 +69,7 @@ Cap capability() {
 
 inline float sigmoid_scalar(float x) { return 1.0f / (1.0f + std::exp(-x)); }
 
+#if CELL_X86
 __attribute__((target("avx512f"))) int64_t sigmoid_avx512(float* x, int64_t m) {
   int64_t i = 0;
   const __m512 zero = _mm512_setzero_ps(), one = _mm512_set1_ps(1.0f);
@@ -80,6 +94,11 @@ __attribute__((target("avx2,fma"))) int64_t sigmoid_avx2(float* x, int64_t m) {
   return i;
 }
 
+#else
+int64_t sigmoid_avx512(float*, int64_t) { return 0; }
+int64_t sigmoid_avx2(float*, int64_t) { return 0; }
+#endif
+
 // sigmoid_ of one contiguous row of m floats, as ATen's kernel runs it on one inner loop
 void sigmoid_row(float* x, int64_t m) {
   int64_t i = 0;
@@ -99,6 +118,7 @@ void tanh_row(const float* in, float* out, int64_t m) {
 bool fma_rounding() { return capability() == Cap::kAvx2 || capability() == Cap::kAvx512; }
 
 // c = f c_prev + i g (addcmul's rounding), row r of n: c_prev broadcast when its column stride is 0
+#if CELL_X86
 __attribute__((target("avx2,fma"))) void cell_state_fma(const float* i_, const float* f_, const float* g_,
                                                         const float* cp, int64_t cp_col, float* c, int64_t n,
                                                         int64_t W) {
@@ -123,6 +143,17 @@ __attribute__((target("avx2,fma"))) void cell_state_fma(const float* i_, const f
   }
 }
 
+#else
+void cell_state_fma(const float* i_, const float* f_, const float* g_, const float* cp, int64_t cp_col, float* c,
+                    int64_t n, int64_t W) {
+  for (int64_t r = 0; r < n; ++r)
+    for (int64_t j = 0; j < W; ++j) {
+      const int64_t o = r * W + j;
+      c[o] = std::fma(i_[o], g_[o], f_[o] * cp[cp_col ? o : r]);
+    }
+}
+#endif
+
 void cell_state_plain(const float* i_, const float* f_, const float* g_, const float* cp, int64_t cp_col, float* c,
                       int64_t n, int64_t W) {
   for (int64_t r = 0; r < n; ++r) {
@@ -135,11 +166,18 @@ void cell_state_plain(const float* i_, const float* f_, const float* g_, const f
   }
 }
 
+#if CELL_X86
 __attribute__((target("avx2,fma"))) void mul_avx2(const float* a, const float* b, float* out, int64_t m) {
   int64_t j = 0;
   for (; j + 8 <= m; j += 8) _mm256_storeu_ps(out + j, _mm256_mul_ps(_mm256_loadu_ps(a + j), _mm256_loadu_ps(b + j)));
   for (; j < m; ++j) out[j] = a[j] * b[j];
 }
+
+#else
+void mul_avx2(const float* a, const float* b, float* out, int64_t m) {
+  for (int64_t j = 0; j < m; ++j) out[j] = a[j] * b[j];
+}
+#endif
 
 void mul_rows(const float* a, const float* b, float* out, int64_t m) {
   if (fma_rounding()) return mul_avx2(a, b, out, m);
@@ -147,6 +185,7 @@ void mul_rows(const float* a, const float* b, float* out, int64_t m) {
 }
 
 // the backward's elementwise step of one member (m = n W floats per gate)
+#if CELL_X86
 __attribute__((target("avx2,fma"))) void backward_fma(const float* dh, const float* dc, const float* o_dtc,
                                                       const float* cc, const float* ch, const float* fg, float* d_pre,
                                                       float* dc_out, int64_t m) {
@@ -166,6 +205,20 @@ __attribute__((target("avx2,fma"))) void backward_fma(const float* dh, const flo
   }
 }
 
+#else
+void backward_fma(const float* dh, const float* dc, const float* o_dtc, const float* cc, const float* ch,
+                  const float* fg, float* d_pre, float* dc_out, int64_t m) {
+  int64_t j = 0;
+  for (; j < m; ++j) {
+    const float d = std::fma(dh[j], o_dtc[j], dc[j]);
+    for (int q = 0; q < 3; ++q) d_pre[q * m + j] = d * cc[q * m + j];
+    d_pre[3 * m + j] = dh[j] * ch[j];
+    dc_out[j] = d * fg[j];
+  }
+}
+
+#endif
+
 void backward_plain(const float* dh, const float* dc, const float* o_dtc, const float* cc, const float* ch,
                     const float* fg, float* d_pre, float* dc_out, int64_t m) {
   for (int64_t j = 0; j < m; ++j) {
@@ -180,8 +233,10 @@ void backward_plain(const float* dh, const float* dc, const float* o_dtc, const 
 bool kernels_present() {
   if (vmsTanh == nullptr || !at::hasMKL()) return false;
   switch (capability()) {
+#if CELL_X86
     case Cap::kAvx512: return Sleef_expf16_u10 != nullptr;
     case Cap::kAvx2: return Sleef_expf8_u10 != nullptr;
+#endif
     case Cap::kDefault: return true;
     default: return false;
   }

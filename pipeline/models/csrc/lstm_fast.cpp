@@ -69,11 +69,12 @@ std::tuple<TensorList, TensorList> lstm_fast_steps(
       }
       Tensor h_new;
       const Tensor& cp = cs[layer];
-      if (fast && cp.is_contiguous() && (cp.size(1) == K || cp.size(1) == 1)) {  // one loop (lstm_cell.cpp)
+      const bool last = layer == layers - 1;
+      if (fast && cp.is_contiguous() && (cp.size(1) == K || cp.size(1) == 1) &&
+          (!last || outs[j + out_off].is_contiguous())) {  // one loop (lstm_cell.cpp)
         Tensor c_new = at::empty({n, K}, gates_all.options());
-        h_new = layer == layers - 1 && outs[j + out_off].is_contiguous() ? outs[j + out_off] : at::empty_like(c_new);
+        h_new = last ? outs[j + out_off] : at::empty_like(c_new);
         cell::forward_columns(gates, cp, c_new, h_new, n);
-        if (layer == layers - 1 && !h_new.is_same(outs[j + out_off])) outs[j + out_off].copy_(h_new);
         hs[layer] = h_new;
         cs[layer] = c_new;
         x = h_new;
