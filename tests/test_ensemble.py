@@ -11,6 +11,7 @@ from pipeline.data.datasets import EnsembleBatches, EpochShuffle
 from pipeline.models.ensemble import SeedEnsemble
 from pipeline.models.fused import model_weights
 from pipeline.models.module import member_losses
+from pipeline.models.optimizer import Adam
 from pipeline.models.registry import build_model
 from pipeline.models.rollout import rollout
 
@@ -71,13 +72,24 @@ def test_unfused_models_train_through_autograd():
 
 @pytest.mark.parametrize("arch", ["lstm", "rnn"])
 def test_member_results_do_not_depend_on_the_ensemble(arch):
-    """Bit for bit: the seeds' grouping into processes must not change the files."""
+    """Bit for bit: the seeds' grouping into processes must not change the files.  At the
+    training's one thread (train.num_threads): with more, ATen splits a reduction such as a
+    bias gradient's sum by the tensor's size, so a member's last bits follow its ensemble."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _member_results_do_not_depend_on_the_ensemble(arch)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _member_results_do_not_depend_on_the_ensemble(arch):
     members = _members(arch, 3, torch.float32)
     history, future = _batch(3, 16, 5, 5, torch.float32)
 
     def run(idx):
         ens = SeedEnsemble([copy.deepcopy(members[i]) for i in idx])
-        opt = torch.optim.Adam(ens.parameters(), lr=1e-3, weight_decay=1e-4, foreach=True)
+        opt = Adam(ens.parameters(), lr=1e-3, weight_decay=1e-4, foreach=True)
         for _ in range(3):
             opt.zero_grad()
             member_losses(ens, history[idx], future[idx]).sum().backward()

@@ -20,12 +20,17 @@ seeds as one ensemble in its own process (two runs of ``lstm``, as two variants 
 i.e. what one training stage for two variants would take against the two stages one after
 the other (the default dvc.yaml: one stage per variant).  ``--seed-epochs`` lengthens these
 runs so that process start-up weighs as little as in the real stage.
+
+``adam_step_ms_e1`` / ``_e3``: one optimizer step on the stacked weights of 1 and 3 members
+with :class:`~pipeline.models.optimizer.Adam` (csrc/adam.cpp's loop), timed in turn with
+torch's own step on the same tensors (``*_torch``, the same bits; ``adam_loop_speedup_*``).
 """
 
 from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import contextlib
 import multiprocessing
 import tempfile
 import time
@@ -41,6 +46,7 @@ from pipeline.data.datasets import BlockWindows, window_loader
 from pipeline.models.curriculum import Curriculum, Phase
 from pipeline.models.ensemble import SeedEnsemble
 from pipeline.models.module import DynamicsModule, multistep_loss
+from pipeline.models.optimizer import Adam, kernel_exact as adam_kernel_exact, torch_adam
 from pipeline.models.registry import build_model
 from pipeline.models.train import VAL_BATCH, make_trainer, quiet_lightning, train_seeds
 
@@ -130,7 +136,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
 
         torch.manual_seed(0)
         plain_model = SeedEnsemble([build_model(args.arch, M)])
-        opt = torch.optim.Adam(plain_model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
+        opt = Adam(plain_model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
         timer = _InterleavedTimer(_plain_loop(plain_model, opt, window_loader(train_set, batch, shuffle_seed=0),
                                               window_loader(val_set, VAL_BATCH)))
         with quiet_lightning():
@@ -143,6 +149,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         lightning_s, plain_s = min(timer.lightning_s[1:]), min(timer.plain_s[1:])
         ratio = float(np.median(np.array(timer.lightning_s[1:]) / np.array(timer.plain_s[1:])))
         seeds = _seeds_throughput(args, d, len(train_set)) if args.seeds > 0 else {}
+    adam = _adam_ab(args.arch, M, cfg.lr, cfg.weight_decay)
     steps = -(-len(train_set) // batch)
     return {
         "arch": args.arch, "batch_size": batch, "train_windows": len(train_set), "val_windows": len(val_set),
@@ -151,8 +158,35 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         "lightning_overhead_ratio": ratio,
         "ms_per_step": 1e3 * lightning_s / steps,
         "paper_training_min": lightning_s * (tc.epochs_per_horizon * (H - 1) + tc.final_epochs) / 60,
+        **adam,
         **seeds,
     }
+
+
+def _adam_ab(arch: str, M: int, lr: float, weight_decay: float, steps: int = 200, repeats: int = 5) -> Dict[str, Any]:
+    """One optimizer step on the stacked weights of 1 and 3 members: :class:`Adam` with
+    csrc/adam.cpp's loop against torch's step (:func:`torch_adam`, the same bits), timed in
+    turn (the fastest of ``repeats`` runs of ``steps`` steps each)."""
+    out: Dict[str, Any] = {"adam_loop": adam_kernel_exact()}
+    for E in (1, 3):
+        torch.manual_seed(0)
+        ens = SeedEnsemble([build_model(arch, M) for _ in range(E)])
+        opt = Adam(ens.parameters(), lr=lr, weight_decay=weight_decay, foreach=True)
+        gen = torch.Generator().manual_seed(0)
+        for p in ens.parameters():
+            p.grad = torch.randn(p.shape, generator=gen)
+        best = {"loop": float("inf"), "torch": float("inf")}
+        for _ in range(repeats + 1):  # the first round warms up
+            for kind in best:
+                with torch_adam() if kind == "torch" else contextlib.nullcontext():
+                    t = time.perf_counter()
+                    for _ in range(steps):
+                        opt.step()
+                    best[kind] = min(best[kind], (time.perf_counter() - t) / steps)
+        out[f"adam_step_ms_e{E}"] = 1e3 * best["loop"]
+        out[f"adam_step_ms_e{E}_torch"] = 1e3 * best["torch"]
+        out[f"adam_loop_speedup_e{E}"] = best["torch"] / best["loop"]
+    return out
 
 
 def _train_lstm(params: Any, blocks: Path, root: Path, workers: int) -> None:
@@ -206,6 +240,10 @@ def describe(r: Dict[str, Any]) -> str:
         f"  plain PyTorch loop:            {r['plain_epoch_s']:.2f} s",
         f"  Lightning overhead ratio:      {r['lightning_overhead_ratio']:.2f}",
         f"  one variant at the paper's 60 epochs: ~{r['paper_training_min']:.1f} min",
+        f"  optimizer step, 1 / 3 members: {r['adam_step_ms_e1']:.3f} / {r['adam_step_ms_e3']:.3f} ms"
+        + (f" (csrc/adam.cpp's loop; torch's step {r['adam_step_ms_e1_torch']:.3f} / {r['adam_step_ms_e3_torch']:.3f} ms: "
+           f"x{r['adam_loop_speedup_e1']:.1f} / x{r['adam_loop_speedup_e3']:.1f})" if r["adam_loop"] else
+           " (torch's step: csrc/adam.cpp's loop does not give its bits here)"),
         *([f"  {r['seeds']} seeds x {r['seed_epochs']} epochs (train_seeds, lstm, incl. validation, logging, start-up):"]
           + [f"    {w} worker(s): {r[f'seeds_wall_s_w{w}']:.1f} s wall = {r[f'seed_windows_per_s_w{w}']:.0f} "
              f"seeds x windows/s, {r[f'seed_epoch_s_w{w}']:.2f} core-s per seed-epoch"

@@ -26,6 +26,7 @@ from lightning.pytorch.core.optimizer import LightningOptimizer
 from pipeline.data.blocks import FEATURES
 from pipeline.models.base import BlockDynamics
 from pipeline.models.ensemble import SeedEnsemble
+from pipeline.models.optimizer import Adam
 from pipeline.models.rollout import rollout
 
 Batch = Tuple[torch.Tensor, ...]  # (history, future, class index[, prior])
@@ -73,8 +74,9 @@ class DynamicsModule(pl.LightningModule):
         # foreach: one multi-tensor update instead of a Python loop over the parameters.  Not
         # fused=True: it does not bump the parameters' versions (the rollout's cached inference
         # weights would go stale), and its vectorized tail rounds a stacked member's entries
-        # differently by their position, so the ensemble's grouping would change the files
-        return torch.optim.Adam(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay, foreach=True)
+        # differently by their position, so the ensemble's grouping would change the files.
+        # Adam: torch's, its update in one C++ loop per parameter (the same bits, optimizer.py)
+        return Adam(self.model.parameters(), lr=self.lr, weight_decay=self.weight_decay, foreach=True)
 
     def training_step(self, batch: Batch | List[Batch], batch_idx: int) -> torch.Tensor:
         """One optimizer step per batch; a list of batches (a

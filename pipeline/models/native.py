@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 
 CODE_DEPS = ("csrc",)  # pipeline.dvcgen: the sources compiled here are code of every stage that imports this
 CSRC = Path(__file__).with_name("csrc")
-SOURCES = ("loops.h", "lstm_cell.cpp", "fused_rollout.cpp", "lstm_fast.cpp", "bindings.cpp")
+SOURCES = ("loops.h", "lstm_cell.cpp", "fused_rollout.cpp", "lstm_fast.cpp", "adam.cpp", "bindings.cpp")
 DISABLE_ENV = "CUTTING_DYNAMICS_NO_CPP"
 NO_CELL_KERNELS_ENV = "CUTTING_DYNAMICS_NO_CELL_KERNELS"  # read by csrc/lstm_cell.cpp at each rollout
 

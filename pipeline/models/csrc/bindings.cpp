@@ -7,5 +7,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward", &backward, "pipeline.models.fused.Rollout.backward's arithmetic");
   m.def("lstm_wavefront", &lstm_wavefront, "pipeline.models.lstm.LSTMDynamics._wavefront");
   m.def("lstm_fast_steps", &lstm_fast_steps, "pipeline.models.lstm.LSTMDynamics.fast_steps");
+  m.def("adam_step", &adam_step, "torch.optim.Adam's foreach step, one loop per parameter (optimizer.py)");
+  m.def("adam_fma_rounding", &adam_fma_rounding, "whether ATen rounds its fmadd once here");
   m.def("lstm_cell_exact", &cell::exact, "whether lstm_cell.cpp's kernels give ATen's bits here (then they run)");
 }

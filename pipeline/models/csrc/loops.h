@@ -65,3 +65,9 @@ std::tuple<TensorList, TensorList> lstm_fast_steps(
     const TensorList& outs, TensorList hs, TensorList cs, int64_t start, int64_t stop, int64_t in_off,
     int64_t out_off, const TensorList& w_ih, const TensorList& w_hh, const TensorList& b,
     const Tensor& gates_all, const TensorList& gates_bias, int64_t n);
+
+// adam.cpp: torch.optim.Adam's foreach update (pipeline/models/optimizer.py) in one loop per parameter.
+bool adam_fma_rounding();
+bool adam_step(const TensorList& params, const TensorList& grads, const TensorList& exp_avgs,
+               const TensorList& exp_avg_sqs, const TensorList& steps, double lr, double beta1, double beta2,
+               double weight_decay, double eps);
