@@ -21,6 +21,8 @@ i.e. what one training stage for two variants would take against the two stages 
 the other (the default dvc.yaml: one stage per variant).  ``--seed-epochs`` lengthens these
 runs so that process start-up weighs as little as in the real stage.
 
+``plain_epoch_s_torch_adam``: the plain loop's epoch with torch's Adam step, timed right after
+each plain epoch (``adam_loop_epoch_speedup`` = it over ``plain_epoch_s``).
 ``adam_step_ms_e1`` / ``_e3``: one optimizer step on the stacked weights of 1 and 3 members
 with :class:`~pipeline.models.optimizer.Adam` (csrc/adam.cpp's loop), timed in turn with
 torch's own step on the same tensors (``*_torch``, the same bits; ``adam_loop_speedup_*``).
@@ -76,18 +78,22 @@ def _write_split(path: Path, n_blocks: int, n_trials: int, M: int, rng: np.rando
 class _InterleavedTimer(pl.Callback):
     """Times each Lightning epoch, from its start to the next one's (or the end of training):
     the steps, validation, the checkpoint saved at the epoch's end and the loggers' writes.
-    Right after it, one plain-loop epoch, so each pair sees the same machine load."""
+    Right after it, one plain-loop epoch, and one more with torch's Adam step instead of
+    csrc/adam.cpp's loop, so each triple sees the same machine load."""
 
     def __init__(self, plain_epoch: Callable[[int], float]) -> None:
         self.plain_epoch = plain_epoch
         self.lightning_s: List[float] = []
         self.plain_s: List[float] = []
+        self.plain_torch_adam_s: List[float] = []
         self._t: Optional[float] = None
 
     def _epoch_done(self, epoch: int) -> None:
         if self._t is not None:
             self.lightning_s.append(time.perf_counter() - self._t)
             self.plain_s.append(self.plain_epoch(epoch))
+            with torch_adam():
+                self.plain_torch_adam_s.append(self.plain_epoch(epoch))
 
     def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         self._epoch_done(trainer.current_epoch - 1)
@@ -147,6 +153,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
                         window_loader(val_set, VAL_BATCH))
         # min over epochs: the least disturbed by other load; the ratio pairs adjacent epochs
         lightning_s, plain_s = min(timer.lightning_s[1:]), min(timer.plain_s[1:])
+        plain_torch_adam_s = min(timer.plain_torch_adam_s[1:])
         ratio = float(np.median(np.array(timer.lightning_s[1:]) / np.array(timer.plain_s[1:])))
         seeds = _seeds_throughput(args, d, len(train_set)) if args.seeds > 0 else {}
     adam = _adam_ab(args.arch, M, cfg.lr, cfg.weight_decay)
@@ -154,7 +161,8 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     return {
         "arch": args.arch, "batch_size": batch, "train_windows": len(train_set), "val_windows": len(val_set),
         "steps_per_epoch": steps, "horizon": H, "history_blocks": L, "threads": tc.num_threads,
-        "epoch_s": lightning_s, "plain_epoch_s": plain_s,
+        "epoch_s": lightning_s, "plain_epoch_s": plain_s, "plain_epoch_s_torch_adam": plain_torch_adam_s,
+        "adam_loop_epoch_speedup": plain_torch_adam_s / plain_s,
         "lightning_overhead_ratio": ratio,
         "ms_per_step": 1e3 * lightning_s / steps,
         "paper_training_min": lightning_s * (tc.epochs_per_horizon * (H - 1) + tc.final_epochs) / 60,
@@ -237,7 +245,8 @@ def describe(r: Dict[str, Any]) -> str:
         f"{r['threads']} thread(s)): {r['train_windows']} train / {r['val_windows']} val windows, "
         f"{r['steps_per_epoch']} steps per epoch",
         f"  Lightning epoch (train + val): {r['epoch_s']:.2f} s ({r['ms_per_step']:.2f} ms/step)",
-        f"  plain PyTorch loop:            {r['plain_epoch_s']:.2f} s",
+        f"  plain PyTorch loop:            {r['plain_epoch_s']:.2f} s (with torch's Adam step: "
+        f"{r['plain_epoch_s_torch_adam']:.2f} s, x{r['adam_loop_epoch_speedup']:.2f})",
         f"  Lightning overhead ratio:      {r['lightning_overhead_ratio']:.2f}",
         f"  one variant at the paper's 60 epochs: ~{r['paper_training_min']:.1f} min",
         f"  optimizer step, 1 / 3 members: {r['adam_step_ms_e1']:.3f} / {r['adam_step_ms_e3']:.3f} ms"
