@@ -191,3 +191,25 @@ def test_the_loop_follows_a_lower_cpu_capability(capability):
                          capture_output=True, text=True)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
     assert "4 passed" in run.stdout, run.stdout[-2000:]
+
+
+@needs_loop
+def test_the_check_catches_a_loop_one_rounding_off(monkeypatch):
+    """kernel_exact() must reject a loop whose result is off by one ulp in one element (a
+    multiply-add rounded twice, say): the loop is only used where it passed."""
+    ext = native.extension()
+
+    class OffByOne:
+        def adam_step(self, params, *rest):
+            ok = ext.adam_step(params, *rest)
+            p = params[-1].view(-1)
+            p[-1] = torch.nextafter(p[-1], torch.tensor(float("inf")))
+            return ok
+
+    monkeypatch.setattr(optimizer.native, "extension", lambda: OffByOne())
+    optimizer.kernel_exact.cache_clear()
+    try:
+        assert not optimizer.kernel_exact()
+        assert optimizer._kernel() is None
+    finally:
+        optimizer.kernel_exact.cache_clear()

@@ -13,7 +13,8 @@ whose kernels reproduce ATen's own (SLEEF's exp in the sigmoid at the dispatched
 width, MKL VML's tanh, FMA in addcmul where ATen's kernels have it) and are checked against
 ATen once per process: where they differ (another CPU family, a torch without MKL) the ATen
 calls run.  So every path gives the same bits (``tests/test_native.py``) and no file depends
-on which ran.  Without a compiler, or with ``CUTTING_DYNAMICS_NO_CPP=1``, the Python loops run;
+on which ran.  The build also holds ``csrc/adam.cpp``, the training optimizer's update in one
+loop per parameter (:mod:`pipeline.models.optimizer`, checked against ``torch.optim.Adam``).  Without a compiler, or with ``CUTTING_DYNAMICS_NO_CPP=1``, the Python loops run;
 with ``CUTTING_DYNAMICS_NO_CELL_KERNELS=1`` the C++ loops make ATen's calls for the cells too.
 
 The build lives in ``TORCH_EXTENSIONS_DIR`` (default ``~/.cache/torch_extensions``) under a
