@@ -46,18 +46,24 @@ NO_CELL_KERNELS_ENV = "CUTTING_DYNAMICS_NO_CELL_KERNELS"  # read by csrc/lstm_ce
 
 
 @contextlib.contextmanager
-def aten_cells() -> Iterator[None]:
-    """Inside the block the C++ loops make ATen's calls for the LSTM cells instead of
-    ``csrc/lstm_cell.cpp``'s kernels (the same bits: the benchmarks' A/B of the kernels)."""
-    old = os.environ.get(NO_CELL_KERNELS_ENV)
-    os.environ[NO_CELL_KERNELS_ENV] = "1"
+def env_switch(name: str) -> Iterator[None]:
+    """Inside the block the environment variable ``name`` is ``1`` (a kernel's off switch,
+    read at each call), then put back as it was."""
+    old = os.environ.get(name)
+    os.environ[name] = "1"
     try:
         yield
     finally:
         if old is None:
-            del os.environ[NO_CELL_KERNELS_ENV]
+            del os.environ[name]
         else:
-            os.environ[NO_CELL_KERNELS_ENV] = old
+            os.environ[name] = old
+
+
+def aten_cells() -> contextlib.AbstractContextManager:
+    """Inside the block the C++ loops make ATen's calls for the LSTM cells instead of
+    ``csrc/lstm_cell.cpp``'s kernels (the same bits: the benchmarks' A/B of the kernels)."""
+    return env_switch(NO_CELL_KERNELS_ENV)
 
 
 def cell_kernels() -> bool:

@@ -21,7 +21,7 @@ import contextlib
 import functools
 import logging
 import os
-from typing import Any, Callable, Dict, Iterator, List, Optional
+from typing import Any, Callable, Dict, List, Optional
 
 import torch
 
@@ -93,18 +93,9 @@ def _plain(group: Dict[str, Any]) -> bool:
                for x in (group["lr"], *group["betas"], group["weight_decay"], group["eps"]))
 
 
-@contextlib.contextmanager
-def torch_adam() -> Iterator[None]:
+def torch_adam() -> contextlib.AbstractContextManager:
     """Inside the block :class:`Adam` takes torch's step (the same bits: the benchmarks' A/B)."""
-    old = os.environ.get(NO_ADAM_KERNEL_ENV)
-    os.environ[NO_ADAM_KERNEL_ENV] = "1"
-    try:
-        yield
-    finally:
-        if old is None:
-            del os.environ[NO_ADAM_KERNEL_ENV]
-        else:
-            os.environ[NO_ADAM_KERNEL_ENV] = old
+    return native.env_switch(NO_ADAM_KERNEL_ENV)
 
 
 def _kernel() -> Any:

@@ -18,17 +18,6 @@
 // (optimizer.py); where it does not, torch's step runs.
 #include "loops.h"
 
-#if !defined(CELL_X86)
-#if defined(__x86_64__)
-#define CELL_X86 1
-#else
-#define CELL_X86 0
-#endif
-#endif
-#if CELL_X86
-#include <immintrin.h>
-#endif
-
 #include <cmath>
 #include <string>
 #include <vector>
@@ -39,9 +28,6 @@ void vmsSqrt(int n, const float* a, float* r, long long mode) __attribute__((wea
 }
 
 namespace {
-
-// MKL's mkl_vml_defines.h: VML_HA | VML_FTZDAZ_OFF | VML_ERRMODE_IGNORE, ATen's mode (ATen/cpu/vml.h)
-constexpr long long kVmlMode = 0x00000002 | 0x00140000 | 0x00000100;
 
 struct Scalars {
   float wd, w, b2, val, bc2s, eps, ss;

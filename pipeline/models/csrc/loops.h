@@ -9,6 +9,23 @@
 #include <tuple>
 #include <vector>
 
+// x86-64 only: the kernels' AVX intrinsics (lstm_cell.cpp, adam.cpp); elsewhere their
+// portable stand-ins compile and the checks against ATen turn the kernels off
+#if !defined(CELL_X86)
+#if defined(__x86_64__)
+#define CELL_X86 1
+#else
+#define CELL_X86 0
+#endif
+#endif
+#if CELL_X86
+#include <immintrin.h>
+#endif
+
+// MKL's mkl_vml_defines.h: VML_HA | VML_FTZDAZ_OFF | VML_ERRMODE_IGNORE, the mode ATen calls
+// VML's functions in (ATen/cpu/vml.h)
+constexpr long long kVmlMode = 0x00000002 | 0x00140000 | 0x00000100;
+
 using at::Tensor;
 using TensorList = std::vector<Tensor>;
 

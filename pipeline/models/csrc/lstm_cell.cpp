@@ -16,18 +16,8 @@
 // calls, as before.  The file is compiled with -ffp-contract=off: each rounding is written out.
 #include "loops.h"
 
-// x86-64 only: elsewhere (aarch64's torch has no MKL) capability() is kOther, exact() is
-// false, and the vector functions below are never reached (their portable stand-ins compile)
-#if !defined(CELL_X86)
-#if defined(__x86_64__)
-#define CELL_X86 1
-#else
-#define CELL_X86 0
-#endif
-#endif
-#if CELL_X86
-#include <immintrin.h>
-#endif
+// x86-64 only (CELL_X86, loops.h): elsewhere (aarch64's torch has no MKL) capability() is
+// kOther, exact() is false, and the vector functions below are never reached
 
 #include <ATen/CPUGeneratorImpl.h>
 #include <ATen/Parallel.h>
@@ -49,8 +39,6 @@ __m512 Sleef_expf16_u10(__m512) __attribute__((weak));
 namespace cell {
 namespace {
 
-// MKL's mkl_vml_defines.h: VML_HA | VML_FTZDAZ_OFF | VML_ERRMODE_IGNORE, ATen's mode (ATen/cpu/vml.h)
-constexpr long long kVmlMode = 0x00000002 | 0x00140000 | 0x00000100;
 
 enum class Cap { kDefault, kAvx2, kAvx512, kOther };
 
