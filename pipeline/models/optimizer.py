@@ -89,7 +89,7 @@ def _plain(group: Dict[str, Any]) -> bool:
         return False
     if any(group.get(k, v) != v for k, v in _PLAIN.items()):
         return False
-    return all(isinstance(x, float) or isinstance(x, int)
+    return all(isinstance(x, (int, float))
                for x in (group["lr"], *group["betas"], group["weight_decay"], group["eps"]))
 
 
@@ -108,7 +108,7 @@ def _kernel() -> Any:
 def kernel_exact() -> bool:
     """Whether ``csrc/adam.cpp``'s loop gives ``torch.optim.Adam``'s bits here (then it runs):
     both optimizers take the same steps on the same random parameters and gradients (lengths
-    1 to 1000: vector bodies and remainders; weight decay off and on; a lerp weight above 0.5),
+    1 to 8 100: vector bodies and remainders; weight decay off and on; a lerp weight above 0.5),
     and every parameter and state must be bit-equal."""
     ext = native.extension()
     if ext is None:
@@ -119,14 +119,14 @@ def kernel_exact() -> bool:
         ref = [torch.randn(s, generator=gen) for s in sizes]
         ours = [p.clone() for p in ref]
         opt_ref = torch.optim.Adam(ref, lr=lr, betas=betas, weight_decay=wd, foreach=True)
-        opt_ours = torch.optim.Adam(ours, lr=lr, betas=betas, weight_decay=wd, foreach=True)
+        opt_ours = Adam(ours, lr=lr, betas=betas, weight_decay=wd, foreach=True)  # its loop, called directly
         for _ in range(3):
             for a, b in zip(ref, ours):
                 a.grad = torch.randn(a.shape, generator=gen) * 10.0 ** float(torch.randint(-4, 2, (), generator=gen))
                 b.grad = a.grad.clone()
             opt_ref.step()
             with torch.no_grad():
-                if not _loop(ext, opt_ours.param_groups[0], Adam._lists(opt_ours, opt_ours.param_groups[0])):  # type: ignore[arg-type]
+                if not _loop(ext, opt_ours.param_groups[0], opt_ours._lists(opt_ours.param_groups[0])):
                     return False
         for a, b in zip(ref, ours):
             sa, sb = opt_ref.state[a], opt_ours.state[b]
