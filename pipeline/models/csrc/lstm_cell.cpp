@@ -172,7 +172,18 @@ void mul_rows(const float* a, const float* b, float* out, int64_t m) {
   for (int64_t j = 0; j < m; ++j) out[j] = a[j] * b[j];
 }
 
-// the backward's elementwise step of one member (m = n W floats per gate)
+// the backward's elementwise step of one member (m = n W floats per gate), from float j on,
+// one FMA rounding in dc + dh o tanh'(c): the vector loop's remainder, and all of it off x86
+inline void backward_fma_from(int64_t j, const float* dh, const float* dc, const float* o_dtc, const float* cc,
+                              const float* ch, const float* fg, float* d_pre, float* dc_out, int64_t m) {
+  for (; j < m; ++j) {
+    const float d = std::fma(dh[j], o_dtc[j], dc[j]);
+    for (int q = 0; q < 3; ++q) d_pre[q * m + j] = d * cc[q * m + j];
+    d_pre[3 * m + j] = dh[j] * ch[j];
+    dc_out[j] = d * fg[j];
+  }
+}
+
 #if CELL_X86
 __attribute__((target("avx2,fma"))) void backward_fma(const float* dh, const float* dc, const float* o_dtc,
                                                       const float* cc, const float* ch, const float* fg, float* d_pre,
@@ -185,24 +196,13 @@ __attribute__((target("avx2,fma"))) void backward_fma(const float* dh, const flo
     _mm256_storeu_ps(d_pre + 3 * m + j, _mm256_mul_ps(h, _mm256_loadu_ps(ch + j)));
     _mm256_storeu_ps(dc_out + j, _mm256_mul_ps(d, _mm256_loadu_ps(fg + j)));
   }
-  for (; j < m; ++j) {
-    const float d = std::fma(dh[j], o_dtc[j], dc[j]);
-    for (int q = 0; q < 3; ++q) d_pre[q * m + j] = d * cc[q * m + j];
-    d_pre[3 * m + j] = dh[j] * ch[j];
-    dc_out[j] = d * fg[j];
-  }
+  backward_fma_from(j, dh, dc, o_dtc, cc, ch, fg, d_pre, dc_out, m);
 }
 
 #else
 void backward_fma(const float* dh, const float* dc, const float* o_dtc, const float* cc, const float* ch,
                   const float* fg, float* d_pre, float* dc_out, int64_t m) {
-  int64_t j = 0;
-  for (; j < m; ++j) {
-    const float d = std::fma(dh[j], o_dtc[j], dc[j]);
-    for (int q = 0; q < 3; ++q) d_pre[q * m + j] = d * cc[q * m + j];
-    d_pre[3 * m + j] = dh[j] * ch[j];
-    dc_out[j] = d * fg[j];
-  }
+  backward_fma_from(0, dh, dc, o_dtc, cc, ch, fg, d_pre, dc_out, m);
 }
 
 #endif
