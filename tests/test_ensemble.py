@@ -70,22 +70,25 @@ def test_unfused_models_train_through_autograd():
     torch.testing.assert_close(member_losses(ens, history, future), ref)
 
 
-@pytest.mark.parametrize("arch", ["lstm", "rnn"])
-def test_member_results_do_not_depend_on_the_ensemble(arch):
+@pytest.mark.parametrize("arch", ["lstm", "rnn", "lstm_dl"])
+@pytest.mark.parametrize("B", [16, 13, 7])
+def test_member_results_do_not_depend_on_the_ensemble(arch, B):
     """Bit for bit: the seeds' grouping into processes must not change the files.  At the
     training's one thread (train.num_threads): with more, ATen splits a reduction such as a
-    bias gradient's sum by the tensor's size, so a member's last bits follow its ensemble."""
+    bias gradient's sum by the tensor's size, so a member's last bits follow its ensemble.
+    An odd batch (an epoch's last, partial batch: 43 windows for LSTM-next's default data)
+    puts a member's slice of the stacked activations at an address MKL rounds differently."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        _member_results_do_not_depend_on_the_ensemble(arch)
+        _member_results_do_not_depend_on_the_ensemble(arch, B)
     finally:
         torch.set_num_threads(threads)
 
 
-def _member_results_do_not_depend_on_the_ensemble(arch):
+def _member_results_do_not_depend_on_the_ensemble(arch, B):
     members = _members(arch, 3, torch.float32)
-    history, future = _batch(3, 16, 5, 5, torch.float32)
+    history, future = _batch(3, B, 5, 5, torch.float32)
 
     def run(idx):
         ens = SeedEnsemble([copy.deepcopy(members[i]) for i in idx])

@@ -15,7 +15,11 @@ shuffle of the windows, and has its own loss; only the arithmetic is batched:
 
 No arithmetic mixes the members, so a member's result is the same in any ensemble, of any
 size (``tests/test_ensemble.py``): how the seeds are grouped into processes does not change
-the files.
+the files.  That needs one more rule: MKL's ``sgemm`` can round a product differently by
+where its operands lie in memory, and member ``e``'s slice of a stacked ``E x rows x TB``
+activation starts ``e rows T B`` floats in.  A batch of ``B`` windows with ``B`` a multiple
+of :data:`ALIGNED_BATCH` keeps every slice on a 64-byte boundary, as a single seed's tensors
+are; any other batch (an epoch's last, partial one) runs member by member.
 """
 
 from __future__ import annotations
@@ -31,6 +35,10 @@ from pipeline.data.datasets import BlockWindows
 from pipeline.models.base import BlockDynamics
 from pipeline.models.fused import Rollout, layout_of, model_weights
 from pipeline.models.rollout import as_paper_pairing, rollout
+
+# windows per batch that keep each member's slice of the stacked activations 64-byte aligned
+# (16 floats: the allocator's alignment); measured: an odd batch changed a member's bits
+ALIGNED_BATCH = 16
 
 
 class _DirectContext:
@@ -101,11 +109,16 @@ class SeedEnsemble(nn.Module):
             losses.sum().backward()
             return losses.detach()
         f_r, dp = future[..., FEATURES["f_r"]], future[..., FEATURES["dp"]]
+        self._check(history, f_r)
         E, B, H, M, _ = future.shape
-        ctx = _DirectContext()
+        target = dp.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1)
         with torch.no_grad():
-            losses = self._fused(history, f_r, dp.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1), prior, ctx)
-            grads = Rollout.backward(ctx, torch.ones_like(losses))[5:]
+            if E > 1 and B % ALIGNED_BATCH:  # member by member, each on its own aligned copies
+                parts = [self._fused_backward(*c) for c in self._member_copies(history, f_r, target, prior)]
+                losses = torch.cat([p[0] for p in parts])
+                grads = tuple(torch.cat(gs) for gs in zip(*(p[1] for p in parts)))
+            else:
+                losses, grads = self._fused_backward(history, f_r, target, prior, self.stacked_weights())
             for w, g in zip(self.stacked_weights(), grads):
                 if w.requires_grad:  # a frozen group (the RNN's stages) gets none, as with autograd
                     w.grad = g if w.grad is None else w.grad.add_(g)
@@ -135,12 +148,38 @@ class SeedEnsemble(nn.Module):
             raise ValueError(f"SeedEnsemble: {self.size} members, history {tuple(history.shape)}, "
                              f"future {tuple(future_f_r.shape)}")
 
+    def _member_copies(self, history: torch.Tensor, future_f_r: torch.Tensor, target: Optional[torch.Tensor],
+                       prior: Optional[torch.Tensor]) -> List[tuple]:
+        """Per member ``e``, its inputs and weights as fresh (64-byte aligned) ``1 x ...``
+        tensors, as a single seed's run has them: ``(history, future_f_r, target, prior,
+        weights)``.  The weights' copies keep autograd's path to the stacked parameters."""
+        def one(x: Optional[torch.Tensor], e: int) -> Optional[torch.Tensor]:
+            return None if x is None else x[e:e + 1].clone()
+
+        return [(one(history, e), one(future_f_r, e), one(target, e), one(prior, e),
+                 tuple(w[e:e + 1].clone() for w in self.stacked_weights())) for e in range(history.shape[0])]
+
+    def _fused_backward(self, history: torch.Tensor, future_f_r: torch.Tensor, target: torch.Tensor,
+                        prior: Optional[torch.Tensor], weights: tuple) -> tuple:
+        """The members' losses and the gradients of their sum for ``weights`` (stacked, in
+        :class:`Rollout`'s order): its forward and backward called directly."""
+        ctx = _DirectContext()
+        losses = self._fused(history, future_f_r, target, prior, ctx, weights)
+        return losses, Rollout.backward(ctx, torch.ones_like(losses))[5:]
+
     def _fused(self, history: torch.Tensor, future_f_r: torch.Tensor, target: Optional[torch.Tensor],
-               prior: Optional[torch.Tensor] = None, ctx: Optional["_DirectContext"] = None) -> torch.Tensor:
-        """The fused rollout (:class:`Rollout`); with ``ctx`` its forward is called directly
-        (no autograd node: :meth:`backward_losses` calls its backward)."""
-        self._check(history, future_f_r)
+               prior: Optional[torch.Tensor] = None, ctx: Optional["_DirectContext"] = None,
+               weights: Optional[tuple] = None) -> torch.Tensor:
+        """The fused rollout (:class:`Rollout`) with ``weights`` (default: the stacked
+        parameters); with ``ctx`` its forward is called directly (no autograd node:
+        :meth:`backward_losses` calls its backward)."""
         E, B, _, M, _ = history.shape
+        if weights is None:
+            self._check(history, future_f_r)
+            if ctx is None and E > 1 and B % ALIGNED_BATCH:  # as backward_losses: member by member
+                return torch.cat([self._fused(h, f, t, p, weights=w)
+                                  for h, f, t, p, w in self._member_copies(history, future_f_r, target, prior)])
+            weights = self.stacked_weights()
         H = future_f_r.shape[2]
         future_f_r = future_f_r.to(history.dtype)
         if self._templates[0].pairing == "next":  # the same inputs, in the paper pairing's layout
@@ -154,8 +193,8 @@ class SeedEnsemble(nn.Module):
                                              future_f_r.reshape(E * B, *future_f_r.shape[2:]))
             prior = prior.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1)  # E x H x 3M x B
         if ctx is not None:
-            return Rollout.forward(ctx, self.layout, history, future_f_r, prior, target, *self.stacked_weights())
-        return Rollout.apply(self.layout, history, future_f_r, prior, target, *self.stacked_weights())
+            return Rollout.forward(ctx, self.layout, history, future_f_r, prior, target, *weights)
+        return Rollout.apply(self.layout, history, future_f_r, prior, target, *weights)
 
     def stacked_weights(self) -> tuple:
         """The stacked parameters in :class:`Rollout`'s order (``self.weights`` without
