@@ -219,7 +219,10 @@ def _digest(root):
 
 
 def test_train_seeds_layout_and_workers(tmp_path, blocks_dir):
-    p = load_params(PROJECT_ROOT, profiles=["test"], overrides=["train.seeds=[2,0,1]"])
+    # 135 windows: each epoch ends on a batch of 7, the odd partial batch at which MKL once
+    # rounded a member of the 2-seed ensemble differently from the same seed alone
+    p = load_params(PROJECT_ROOT, profiles=["test"], overrides=["train.seeds=[2,0,1]", "train.max_train_samples=135"])
+    assert p.train.batch_size == 32
     one = train_seeds(p, "lstm", blocks_dir, tmp_path / "w1" / "models", tmp_path / "w1" / "live", workers=1)
     assert list(one) == [2, 0, 1]
     assert list_seeds(tmp_path / "w1" / "models") == [0, 1, 2]
