@@ -10,7 +10,7 @@ import pytest
 from pipeline.bench import step as bench_step
 from pipeline.config import PROJECT_ROOT, load_params
 from pipeline.models import native
-from pipeline.models.ensemble import SeedEnsemble
+from pipeline.models.ensemble import ALIGNED_BATCH, SeedEnsemble
 from pipeline.models.registry import build_model
 
 
@@ -43,15 +43,18 @@ def test_the_step_flops_are_the_hand_count_for_every_member_and_window() -> None
 def test_the_cpp_and_python_loops_dispatch_the_same_operators(arch: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """The C++ loops make the Python loops' calls (pipeline/models/native.py) when the LSTM
     cells are ATen's calls too, and fewer with lstm_cell.cpp's kernels; the stacked ensemble
-    makes as many calls for E members and B windows as for one."""
+    makes as many calls for E members and B windows as for one, at an aligned batch (a
+    multiple of ensemble.ALIGNED_BATCH; any other runs member by member)."""
     if native.extension() is None:
         pytest.skip("no C++ build on this machine")
     M = 10
     big = SeedEnsemble([build_model(arch, M) for _ in range(3)])
     small = SeedEnsemble([build_model(arch, M)])
-    batch = bench_step._batch(3, 4, 5, 3, M, 0)
+    batch = bench_step._batch(3, ALIGNED_BATCH, 5, 3, M, 0)
     cpp = bench_step.count_step(big, *batch)
-    cpp_small = bench_step.count_step(small, *bench_step._batch(1, 2, 5, 3, M, 0))
+    cpp_small = bench_step.count_step(small, *bench_step._batch(1, ALIGNED_BATCH // 2, 5, 3, M, 0))
+    odd = bench_step.count_step(big, *bench_step._batch(3, 5, 5, 3, M, 0))
+    assert odd["operator_calls"] > 3 * cpp_small["operator_calls"]  # member by member
     kernels = native.extension().lstm_cell_exact()
     monkeypatch.setenv(native.NO_CELL_KERNELS_ENV, "1")
     aten_cells = bench_step.count_step(big, *batch)

@@ -61,8 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--arch", choices=ARCHS, action="append",
                         help="architecture (repeat for several; default: both)")
     parser.add_argument("--members", type=_ints, default=[1, 2, 3], help="ensemble sizes E (default 1,2,3)")
-    parser.add_argument("--batch-sizes", type=_ints, default=[8, 64, 256],
-                        help="windows per member B (default 8,64,256; train.batch_size is added)")
+    parser.add_argument("--batch-sizes", type=_ints, default=[16, 64, 256],
+                        help="windows per member B (default 16,64,256; train.batch_size is added; an ensemble "
+                             "runs a B that is not a multiple of 16 member by member)")
     parser.add_argument("--steps", type=int, default=40, help="steps per timed run (default 40)")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per figure, the fastest kept (default 5)")
 
@@ -164,7 +165,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
         raise ValueError(f"--steps and --repeats: must be >= 1, got {steps} and {repeats}")
     archs = list(getattr(args, "arch", None) or ARCHS)
     members = sorted(set(getattr(args, "members", [1, 2, 3])))
-    sizes = sorted(set(getattr(args, "batch_sizes", [8, 64, 256])) | {batch})
+    sizes = sorted(set(getattr(args, "batch_sizes", [16, 64, 256])) | {batch})
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     kernels = native.cell_kernels()
