@@ -113,7 +113,7 @@ class SeedEnsemble(nn.Module):
         E, B, H, M, _ = future.shape
         target = dp.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1)
         with torch.no_grad():
-            if E > 1 and B % ALIGNED_BATCH:  # member by member, each on its own aligned copies
+            if self._by_member(history):
                 parts = [self._fused_backward(*c) for c in self._member_copies(history, f_r, target, prior)]
                 losses = torch.cat([p[0] for p in parts])
                 grads = tuple(torch.cat(gs) for gs in zip(*(p[1] for p in parts)))
@@ -148,6 +148,12 @@ class SeedEnsemble(nn.Module):
             raise ValueError(f"SeedEnsemble: {self.size} members, history {tuple(history.shape)}, "
                              f"future {tuple(future_f_r.shape)}")
 
+    @staticmethod
+    def _by_member(history: torch.Tensor) -> bool:
+        """Whether a batch runs member by member, each on its own aligned copies
+        (:meth:`_member_copies`): several members and ``B`` not a multiple of ``ALIGNED_BATCH``."""
+        return history.shape[0] > 1 and history.shape[1] % ALIGNED_BATCH != 0
+
     def _member_copies(self, history: torch.Tensor, future_f_r: torch.Tensor, target: Optional[torch.Tensor],
                        prior: Optional[torch.Tensor]) -> List[tuple]:
         """Per member ``e``, its inputs and weights as fresh (64-byte aligned) ``1 x ...``
@@ -176,7 +182,7 @@ class SeedEnsemble(nn.Module):
         E, B, _, M, _ = history.shape
         if weights is None:
             self._check(history, future_f_r)
-            if ctx is None and E > 1 and B % ALIGNED_BATCH:  # as backward_losses: member by member
+            if ctx is None and self._by_member(history):
                 return torch.cat([self._fused(h, f, t, p, weights=w)
                                   for h, f, t, p, w in self._member_copies(history, future_f_r, target, prior)])
             weights = self.stacked_weights()
