@@ -242,6 +242,69 @@ def test_train_seeds_layout_and_workers(tmp_path, blocks_dir):
                     "lstm", blocks_dir, tmp_path / "x", tmp_path / "xl")
 
 
+def _true_from_call(n):
+    """A predicate false on its first ``n - 1`` calls, true from call ``n`` on."""
+    calls = []
+
+    def idle():
+        calls.append(1)
+        return len(calls) >= n
+    return idle
+
+
+def test_a_group_hands_seeds_to_an_idle_worker_with_the_same_files(tmp_path, blocks_dir, monkeypatch):
+    """3 seeds on 2 workers: the 2-seed group splits at an epoch end once the other worker is
+    idle (here: forced at the end of epoch 2 of 3, at the final horizon, so each member's best
+    epoch so far moves too), and the files are those of one process training all 3 at once."""
+    import pipeline.models.train as train
+
+    p = load_params(PROJECT_ROOT, profiles=["test"], overrides=[
+        "train.seeds=[2,0,1]", "train.max_train_samples=135", "train.final_epochs=2"])
+    cache = tmp_path / "cache"
+    one = train_seeds(p, "lstm", blocks_dir, tmp_path / "w1" / "models", tmp_path / "w1" / "live", workers=1,
+                      cache_dir=cache)
+    splits = []
+    real = train.hand_off
+    monkeypatch.setattr(train, "hand_off", lambda *a: splits.append((list(a[1]), a[2], a[4])) or real(*a))
+    monkeypatch.setattr(train, "_idle_worker", lambda running, size: _true_from_call(2))
+    two = train_seeds(p, "lstm", blocks_dir, tmp_path / "w2" / "models", tmp_path / "w2" / "live", workers=2,
+                      cache_dir=cache)
+    assert splits == [([2, 1], [[2], [1]], 1)]  # seeds 2 and 1 (worker 0's), after epoch 2 (index 1)
+    assert {s: r["val_loss"] for s, r in two.items()} == {s: r["val_loss"] for s, r in one.items()}
+    for sub in ("models", "live"):
+        assert _digest(tmp_path / "w1" / sub) == _digest(tmp_path / "w2" / sub), sub
+    assert not any(cache.rglob("*")) or not any(f.is_file() for f in cache.rglob("*"))  # nothing left behind
+
+
+def test_a_run_killed_after_a_hand_off_resumes_the_parts(tmp_path, blocks_dir):
+    """A group that split is noted in its checkpoint directory: the next run resumes each part
+    from its own checkpoint (not the group from epoch 0), with the same files."""
+    from pipeline.models.handoff import HANDOFF_FILE, HandedOff
+    from pipeline.models.train import checkpoint_dir, train_group
+
+    p = load_params(PROJECT_ROOT, profiles=["test"], overrides=["train.seeds=[2,0,1]", "train.max_train_samples=135"])
+    cache = tmp_path / "cache"
+    one = train_seeds(p, "lstm", blocks_dir, tmp_path / "w1" / "models", tmp_path / "w1" / "live", workers=1,
+                      cache_dir=cache)
+    group = {2: tmp_path / "x" / "seed2", 1: tmp_path / "x" / "seed1"}
+    with pytest.raises(HandedOff) as raised:
+        train_group(p, "lstm", blocks_dir, group, cache_dir=cache, idle=lambda: True)
+    assert raised.value.parts == [[2], [1]] and raised.value.epoch == 0
+    group_dir = checkpoint_dir(p, "lstm", blocks_dir, [2, 1], cache)
+    assert (group_dir / HANDOFF_FILE).exists() and not list(group_dir.glob("*.ckpt"))
+    for s in (2, 1):  # each part's checkpoint after epoch 1, with its live directory
+        part = checkpoint_dir(p, "lstm", blocks_dir, [s], cache)
+        assert torch.load(part / "last.ckpt", weights_only=False)["epoch"] == 0
+        assert (part / "live" / f"seed{s}" / "metrics.json").exists()
+    assert not any(d.exists() for d in group.values())  # nothing written as finished
+    two = train_seeds(p, "lstm", blocks_dir, tmp_path / "w2" / "models", tmp_path / "w2" / "live", workers=2,
+                      cache_dir=cache)
+    assert all(r["resumed"] for s, r in two.items() if s in (2, 1))
+    for sub in ("models", "live"):
+        assert _digest(tmp_path / "w1" / sub) == _digest(tmp_path / "w2" / sub), sub
+    assert not group_dir.exists()
+
+
 class FirstBatches(pl.Callback):
     """The first optimizer step's history batch of every epoch."""
 

@@ -39,7 +39,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Sequence
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence
 
 import lightning.pytorch as pl
 import torch
@@ -57,6 +57,7 @@ from pipeline.models.curriculum import Curriculum, phases_for
 from pipeline.models.io import save_model
 from pipeline.models.lstm_dl import fit_lag_on_windows
 from pipeline.models.ensemble import SeedEnsemble
+from pipeline.models.handoff import HandOff, HandedOff, hand_off, handed_off_parts, halves
 from pipeline.models.module import DynamicsModule
 from pipeline.models.registry import build_model
 
@@ -173,6 +174,17 @@ def write_curve(path: Path | str, rows: Sequence[Dict[str, float]], extra: Optio
     for row in rows:
         w.writerow({**extra, **row})
     atomic_write_text(path, fh.getvalue())
+
+
+def checkpoint_dir(params: Params, name: str, blocks_dir: Path, seeds: Sequence[int],
+                   cache_dir: Path | str | None = None, velocity_lag: Optional[float] = None) -> Path:
+    """The resume directory of a group of ``seeds``: ``<cache_dir>/<name>/seed<s_...>-<hash>``
+    (hash of the seeds' :func:`run_key` and a given velocity lag)."""
+    keys = "-".join(run_key(params, name, blocks_dir, s) for s in seeds)
+    if params.models[name].velocity_lag and velocity_lag is not None:  # a given lag is an input of the run too
+        keys += f"-lag{velocity_lag!r}"
+    tag = "_".join(str(s) for s in seeds)
+    return Path(cache_dir or DEFAULT_CACHE) / name / f"seed{tag}-{hashlib.sha256(keys.encode()).hexdigest()[:16]}"
 
 
 def run_key(params: Params, name: str, blocks_dir: Path, seed: int) -> str:
@@ -316,6 +328,7 @@ def train_group(
     progress: bool = False,
     position: int = 0,
     velocity_lag: Optional[float] = None,
+    idle: Optional[Callable[[], bool]] = None,
 ) -> Dict[int, Dict[str, Any]]:
     """Train variant ``name`` for the seeds of ``out_dirs`` at once, as one
     :class:`~pipeline.models.ensemble.SeedEnsemble` (each seed's model, batches, losses and
@@ -326,6 +339,12 @@ def train_group(
     ``velocity_lag: true`` (the ``velocity_lag`` stage's, fitted on the whole training split);
     None fits it here on the variant's training windows.  The other arguments and the results
     (per seed) are those of :func:`train_variant`.
+
+    ``idle``: polled at each epoch end; once true (a worker has nothing to do), a group of
+    several seeds stops there and splits in two (:mod:`pipeline.models.handoff`) and this
+    raises :class:`~pipeline.models.handoff.HandedOff` with the parts, each to be resumed as
+    its own group (:func:`train_seeds` does).  So it does, at once, for a group an
+    interrupted run had split.
     """
     blocks_dir = Path(blocks_dir)
     _check_inputs(params, name, blocks_dir)
@@ -345,13 +364,15 @@ def train_group(
                          f"{train_set.path} has blocks of {train_set.block_size} steps")
 
     torch.set_num_threads(tc.num_threads)
-    keys = "-".join(run_key(params, name, blocks_dir, s) for s in seeds)
-    if cfg.velocity_lag and velocity_lag is not None:  # a given lag is an input of the run too
-        keys += f"-lag{velocity_lag!r}"
-    tag = "_".join(str(s) for s in seeds)
-    ckpt_dir = Path(cache_dir or DEFAULT_CACHE) / name / f"seed{tag}-{hashlib.sha256(keys.encode()).hexdigest()[:16]}"
+
+    def group_dir(group: Sequence[int]) -> Path:
+        return checkpoint_dir(params, name, blocks_dir, group, cache_dir, velocity_lag)
+
+    ckpt_dir = group_dir(seeds)
     if not resume and ckpt_dir.exists():
         shutil.rmtree(ckpt_dir)
+    if resume and (noted := handed_off_parts(ckpt_dir)) is not None:
+        raise HandedOff(*noted, ckpt_dir)  # an earlier run split this group: each part resumes from its own
     last = ckpt_dir / "last.ckpt"
     resumed = resume and last.exists() and resumable(last, len(seeds))
     run_lives = [ckpt_dir / "live" / f"seed{s}" for s in seeds]
@@ -375,8 +396,10 @@ def train_group(
         module = DynamicsModule(ensemble, curriculum.phases[0].lr, curriculum.phases[0].weight_decay, H, seeds)
         label = f"{name} seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
         bar = [EpochBar(label, position)] if progress else []
-        trainer = make_trainer(curriculum, [*bar, *callbacks, *early_stopping_callbacks(params, curriculum)], ckpt_dir,
-                               live_loggers(run_lives, seeds, resumed))
+        # only a fused ensemble's checkpoint splits into its members' (handoff.split_checkpoint)
+        handoff = [HandOff(idle)] if idle is not None and len(seeds) > 1 and ensemble.fused else []
+        trainer = make_trainer(curriculum, [*bar, *callbacks, *early_stopping_callbacks(params, curriculum), *handoff],
+                               ckpt_dir, live_loggers(run_lives, seeds, resumed))
         # lstm_dl's damping law: once per window, not at every step and every validation
         train_prior, val_prior = ensemble.window_prior(train_set), ensemble.window_prior(val_set)
         train_data = train_set if train_prior is None else AnnotatedWindows(train_set, train_prior)
@@ -388,6 +411,10 @@ def train_group(
             val_dataloaders=window_loader(val_data, VAL_BATCH),
             ckpt_path=str(last) if resumed else None,
         )
+    if handoff and handoff[0].epoch is not None:
+        parts = halves(seeds)
+        hand_off(ckpt_dir, seeds, parts, group_dir, handoff[0].epoch)
+        raise HandedOff(parts, handoff[0].epoch, ckpt_dir, time.perf_counter() - start)
     if trainer.current_epoch < curriculum.total_epochs:
         raise TrainingInterrupted(
             f"models.{name} seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}: stopped after epoch "
@@ -421,9 +448,27 @@ def train_group(
     return results
 
 
+def _part(job: Dict[str, Any], seeds: Sequence[int]) -> Dict[str, Any]:
+    """The :func:`train_group` job of some of ``job``'s seeds (a part of a split group)."""
+    return {**job, "out_dirs": {s: job["out_dirs"][s] for s in seeds},
+            "live_dirs": {s: job["live_dirs"][s] for s in seeds}}
+
+
+def _with_split_seconds(results: Dict[int, Dict[str, Any]], seconds: float) -> Dict[int, Dict[str, Any]]:
+    return {s: {**r, "seconds": r["seconds"] + seconds} for s, r in results.items()}
+
+
 def _train_group(job: Dict[str, Any]) -> Dict[int, Dict[str, Any]]:
-    """One group of seeds' :func:`train_group` in a worker process (``train.num_threads`` threads)."""
-    return train_group(**job)
+    """One group of seeds' :func:`train_group` in a worker process (``train.num_threads``
+    threads); a group an interrupted run had split trains its parts one after the other."""
+    try:
+        return train_group(**job)
+    except HandedOff as h:
+        results: Dict[int, Dict[str, Any]] = {}
+        for part in h.parts:
+            results.update(_with_split_seconds(_train_group(_part(job, part)), h.seconds))
+        shutil.rmtree(h.group_dir, ignore_errors=True)
+        return results
 
 
 def train_seeds(
@@ -436,8 +481,11 @@ def train_seeds(
 
     The seeds are split over ``workers`` (default ``train.workers``) processes of
     ``train.num_threads`` threads each, seed ``i`` to worker ``i % workers``; a worker trains
-    its seeds as one ensemble (:func:`train_group`).  A seed's result does not depend on the
-    ensemble it is trained in, so every worker count gives the same files.
+    its seeds as one ensemble (:func:`train_group`).  When a worker has finished while the
+    first (this process's) group still has several seeds, that group hands half of them to
+    the idle worker at its next epoch end (:mod:`pipeline.models.handoff`: with 3 seeds on
+    2 workers, both cores work to the end).  A seed's result does not depend on the ensemble
+    it is trained in nor on where its epochs ran, so every worker count gives the same files.
     """
     if name not in params.models:
         raise KeyError(f"models.{name}: no such model variant (have {', '.join(params.models)})")
@@ -460,8 +508,28 @@ def train_seeds(
         # spawn, not fork: a forked OpenMP/torch thread pool can deadlock the child
         ctx = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(workers - 1, mp_context=ctx) as pool:
-            futures = [pool.submit(_train_group, job) for job in jobs[1:]]
-            results = _train_group(jobs[0])
-            for f in futures:
-                results.update(f.result())
+            # (a group's job, the seconds its seeds trained before a split)
+            running = [(pool.submit(_train_group, job), 0.0) for job in jobs[1:]]
+            results = {}
+            job, before, split = jobs[0], 0.0, []
+            while True:
+                try:
+                    idle = _idle_worker([f for f, _ in running], workers - 1)
+                    results.update(_with_split_seconds(train_group(**job, idle=idle), before))
+                    break
+                except HandedOff as h:  # a part to the idle worker, this process resumes the other
+                    kept, *moved = h.parts
+                    before += h.seconds
+                    split.append(h.group_dir)
+                    running += [(pool.submit(_train_group, _part(job, part)), before) for part in moved]
+                    job = _part(job, kept)
+            for f, seconds in running:
+                results.update(_with_split_seconds(f.result(), seconds))
+        for d in split:  # every part is done: the split group's note goes
+            shutil.rmtree(d, ignore_errors=True)
     return {seed: results[seed] for seed in seeds}
+
+
+def _idle_worker(running: Sequence[concurrent.futures.Future], pool_size: int) -> Callable[[], bool]:
+    """Whether one of the pool's ``pool_size`` processes has no job left among ``running``."""
+    return lambda: sum(not f.done() for f in running) < pool_size
