@@ -273,7 +273,7 @@ def test_a_group_hands_seeds_to_an_idle_worker_with_the_same_files(tmp_path, blo
     assert {s: r["val_loss"] for s, r in two.items()} == {s: r["val_loss"] for s, r in one.items()}
     for sub in ("models", "live"):
         assert _digest(tmp_path / "w1" / sub) == _digest(tmp_path / "w2" / sub), sub
-    assert not any(cache.rglob("*")) or not any(f.is_file() for f in cache.rglob("*"))  # nothing left behind
+    assert not any(f.is_file() for f in cache.rglob("*"))  # no checkpoint and no note left behind
 
 
 def test_a_run_killed_after_a_hand_off_resumes_the_parts(tmp_path, blocks_dir):
@@ -286,6 +286,7 @@ def test_a_run_killed_after_a_hand_off_resumes_the_parts(tmp_path, blocks_dir):
     cache = tmp_path / "cache"
     one = train_seeds(p, "lstm", blocks_dir, tmp_path / "w1" / "models", tmp_path / "w1" / "live", workers=1,
                       cache_dir=cache)
+    assert not any(f.is_file() for f in cache.rglob("*"))  # a finished run keeps no checkpoint
     group = {2: tmp_path / "x" / "seed2", 1: tmp_path / "x" / "seed1"}
     with pytest.raises(HandedOff) as raised:
         train_group(p, "lstm", blocks_dir, group, cache_dir=cache, idle=lambda: True)
@@ -300,6 +301,7 @@ def test_a_run_killed_after_a_hand_off_resumes_the_parts(tmp_path, blocks_dir):
     two = train_seeds(p, "lstm", blocks_dir, tmp_path / "w2" / "models", tmp_path / "w2" / "live", workers=2,
                       cache_dir=cache)
     assert all(r["resumed"] for s, r in two.items() if s in (2, 1))
+    assert {s: r["val_loss"] for s, r in two.items()} == {s: r["val_loss"] for s, r in one.items()}
     for sub in ("models", "live"):
         assert _digest(tmp_path / "w1" / sub) == _digest(tmp_path / "w2" / sub), sub
     assert not group_dir.exists()
