@@ -299,3 +299,39 @@ def test_a_variant_learns_from_its_regimes_only(blocks, tmp_path):
     assert expl["train"] < both["train"] and expl["val"] < both["val"]
     model, _ = load_model(tmp_path / "next")
     assert model.pairing == "next"
+
+
+def test_evaluate_variant_predicts_each_window_once(blocks, tmp_path, monkeypatch):
+    """A seed's val windows are predicted once (the curve and both regimes' curves read off
+    those predictions) and its test windows once (the role means and the regime tables), and
+    every metric equals the one computed on its own (a regime-filtered split, `regime_table`)."""
+    params = load_params(PROJECT_ROOT, profiles=["test"])
+    L, H, T = params.preprocess.history_blocks, params.evaluate.max_horizon, params.evaluate.test_horizon
+    norm = Normalizer.load(blocks / "stats.json")
+    law = ev.damping_law_predictor(norm, DT)
+    predicted = []
+
+    def counting(normalizer, dt):
+        def predict(history, future_f_r, ka):
+            predicted.append(len(history))
+            return law(history, future_f_r, ka)
+        return predict
+
+    monkeypatch.setattr(ev, "damping_law_predictor", counting)
+    metrics = ev.evaluate_variant(params, "damping_law", blocks, tmp_path / "none", tmp_path / "m.json", tmp_path / "p.csv")
+    val, test = BlockWindows(blocks / "val.npz", L, H), BlockWindows(blocks / "test.npz", L, T)
+    assert sum(predicted) == len(val) + len(test)
+    for regime in ev.REGIMES:
+        alone = ev.horizon_mse(law, blocks / "val.npz", norm, L, H, 7, regimes=[regime])
+        np.testing.assert_allclose(metrics["val_mse_by_regime_mm2"][regime], alone, rtol=1e-9)
+    np.testing.assert_allclose(metrics["val_mse_by_horizon_mm2"], ev.horizon_mse(law, blocks / "val.npz", norm, L, H, 7),
+                               rtol=1e-9)
+    table = ev.regime_table(law, blocks / "test.npz", norm, L, T, 64)
+    for regime in ev.REGIMES:
+        for role in ev.ROLES + ("total",):
+            for h in ("h1", f"h{T}"):
+                assert metrics["test_mse_mm2"][regime][role][h] == pytest.approx(table["xyz"][regime][role][h], rel=1e-9)
+                assert metrics["test_mse_z_mm2"][regime][role][h] == pytest.approx(table["z"][regime][role][h], rel=1e-9)
+    means = ev.test_mse(law, blocks / "test.npz", norm, L, T, 64)
+    for role, value in metrics[f"test_mse_h{T}_mm2"].items():
+        assert value == pytest.approx(means[role], rel=1e-9)

@@ -207,6 +207,15 @@ def _windows(split_npz: Path | str, history: int, horizon: int,
     return windows
 
 
+def _curve(errors: np.ndarray, block_size: int, mask: Optional[np.ndarray] = None) -> np.ndarray:
+    """``(H,)`` per-block MSE (mm^2) from the ``NW x H x 3`` errors of :func:`window_errors`
+    (only the windows of ``mask``, ``(NW,)`` bool, when given)."""
+    errors = errors.sum(axis=2)  # NW x H
+    if mask is not None:
+        errors = errors[mask]
+    return errors.mean(axis=0) / (block_size * 3)
+
+
 def horizon_mse(
     predictor: Predictor,
     split_npz: Path | str,
@@ -220,17 +229,14 @@ def horizon_mse(
     over every window of the split (entry h-1 is the error of the h-th predicted block);
     ``regimes``: only the windows of trials of these regimes."""
     windows = _windows(split_npz, history, max_horizon, regimes)
-    errors = window_errors(predictor, windows, normalizer, batch_size).sum(axis=2)  # NW x H
-    return errors.mean(axis=0) / (windows.block_size * 3)
+    return _curve(window_errors(predictor, windows, normalizer, batch_size), windows.block_size)
 
 
-def _regime_curve(predictor: Predictor, split_npz: Path | str, normalizer: Normalizer, history: int,
-                  max_horizon: int, batch_size: int, regime: str) -> Optional[np.ndarray]:
-    """:func:`horizon_mse` of one regime, None if the split has no such window."""
-    try:
-        return horizon_mse(predictor, split_npz, normalizer, history, max_horizon, batch_size, [regime])
-    except EvaluationError:
-        return None
+def _regime_curve(errors: np.ndarray, windows: BlockWindows, regime: str) -> Optional[np.ndarray]:
+    """:func:`horizon_mse` of one regime from the split's window errors (the same windows a
+    ``regimes=[regime]`` split gives, in the same order), None if it has no such window."""
+    mask = windows.regime == regime
+    return _curve(errors, windows.block_size, mask) if mask.any() else None
 
 
 def test_mse(
@@ -245,9 +251,13 @@ def test_mse(
     seen-class trials, unseen-class trials and all of them (pooled): ``{seen, unseen, total}``.
     A role without a window (no trial, or none long enough) is ``None``."""
     windows = _windows(split_npz, history, horizon)
+    return _test_mse(windows, window_errors(predictor, windows, normalizer, batch_size))
+
+
+def _test_mse(windows: BlockWindows, errors: np.ndarray) -> Dict[str, Optional[float]]:
+    """:func:`test_mse` from the split's ``NW x H x 3`` window errors."""
     roles = _window_roles(windows)
-    errors = window_errors(predictor, windows, normalizer, batch_size).sum(axis=2)  # NW x H
-    per_window = errors.mean(axis=1) / (windows.block_size * 3)  # every window has H x M x 3 entries
+    per_window = errors.sum(axis=2).mean(axis=1) / (windows.block_size * 3)  # every window has H x M x 3 entries
     out: Dict[str, Optional[float]] = {}
     for role in ROLES:
         mask = roles == role
@@ -272,9 +282,13 @@ def regime_table(
     ``K[regime][role]["ka=<Ka>"]`` the same on all axes for the windows of each trial Ka
     (``{}`` without Ka or with more than ``MAX_KA_GROUPS`` of them)."""
     windows = _windows(split_npz, history, horizon)
+    return _regime_table(windows, window_errors(predictor, windows, normalizer, batch_size), horizon)
+
+
+def _regime_table(windows: BlockWindows, errors: np.ndarray, horizon: int) -> Dict[str, dict]:
+    """:func:`regime_table` from the split's ``NW x H x 3`` window errors."""
     roles = _window_roles(windows)
     regimes = windows.regime
-    errors = window_errors(predictor, windows, normalizer, batch_size)  # NW x H x 3
     M = windows.block_size
     per_axes = {"xyz": (errors.sum(axis=2), 3 * M), "z": (errors[..., 2], M)}  # NW x H, entries per block
     out: Dict[str, dict] = {}
@@ -529,13 +543,18 @@ def evaluate_variant(
     per_seed_curves: Dict[int, Dict[str, Optional[np.ndarray]]] = {}
     per_seed_tables: Dict[int, Dict[str, dict]] = {}
     per_seed_ranking: Dict[int, Dict[str, Any]] = {}
+    # each split's windows are predicted once per seed; every metric of the split is read off
+    # those errors (the regimes' curves are the same windows as a regime-filtered split)
+    val_windows = _windows(val_npz, history, ev.max_horizon)
+    test_windows = _windows(test_npz, history, ev.test_horizon)
     for seed, predictor in tqdm(predictors.items(), desc=f"evaluate {name}", unit="seed", file=sys.stderr,
                                 leave=False):
-        per_seed_horizon[seed] = horizon_mse(predictor, val_npz, normalizer, history, ev.max_horizon, ev.batch_size)
-        per_seed_curves[seed] = {r: _regime_curve(predictor, val_npz, normalizer, history, ev.max_horizon,
-                                                  ev.batch_size, r) for r in REGIMES}
-        per_seed_test[seed] = test_mse(predictor, test_npz, normalizer, history, ev.test_horizon, ev.batch_size)
-        per_seed_tables[seed] = regime_table(predictor, test_npz, normalizer, history, ev.test_horizon, ev.batch_size)
+        val_errors = window_errors(predictor, val_windows, normalizer, ev.batch_size)
+        per_seed_horizon[seed] = _curve(val_errors, block_size)
+        per_seed_curves[seed] = {r: _regime_curve(val_errors, val_windows, r) for r in REGIMES}
+        test_errors = window_errors(predictor, test_windows, normalizer, ev.batch_size)
+        per_seed_test[seed] = _test_mse(test_windows, test_errors)
+        per_seed_tables[seed] = _regime_table(test_windows, test_errors, ev.test_horizon)
         if states is not None:
             from pipeline.evaluation.ranking import ranking_spearman
 
