@@ -11,6 +11,7 @@ checks them all; cross-key rules (split totals, horizons vs. data) are in ``_che
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
@@ -20,6 +21,10 @@ from omegaconf.errors import OmegaConfBaseException
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 PARAMS_FILE = "params.yaml"
+# at most this many processes per stage (collect.workers, train.workers, mpc.workers), set by
+# a scheduler that runs stages side by side (pipeline.repro); outputs do not depend on them
+MAX_WORKERS_ENV = "CUTTING_DYNAMICS_MAX_WORKERS"
+WORKER_KEYS = ("collect", "train", "mpc")
 
 
 class ParamsError(ValueError):
@@ -542,7 +547,24 @@ def load_params(
     except OmegaConfBaseException as exc:  # pragma: no cover - yaml errors
         raise ParamsError(f"{params_path}: {exc}") from exc
     layers += [_parse_override(o) for o in overrides]
-    return params_from_layers(layers)
+    return _cap_workers(params_from_layers(layers))
+
+
+def _cap_workers(params: "Params") -> "Params":
+    """``collect/train/mpc.workers`` at most ``CUTTING_DYNAMICS_MAX_WORKERS`` when it is set (a
+    scheduler's share of the cores, like ``OMP_NUM_THREADS``); the params otherwise."""
+    value = os.environ.get(MAX_WORKERS_ENV, "")
+    if not value:
+        return params
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ParamsError(f"{MAX_WORKERS_ENV}: must be an integer >= 1, got {value!r}")
+    sections = {key: getattr(params, key) for key in WORKER_KEYS}
+    capped = {key: dataclasses.replace(c, workers=min(c.workers, n)) for key, c in sections.items()}
+    return dataclasses.replace(params, **capped)
 
 
 def _dropped_models(cfg: Any) -> List[str]:

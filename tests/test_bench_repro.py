@@ -43,3 +43,17 @@ def test_repro_bench_on_the_test_profile(tmp_path):
     assert all(s > 0 for s in r["stages"].values())
     assert "report" in repro.describe(r)
     assert (tmp_path / "copy" / "reports" / "report.md").exists()
+
+
+def test_parallel_stage_times_from_the_runner_s_output():
+    lines = [
+        "repro [    1.7 s] 3 of 3 stages to run, 2 cores\n",
+        "repro [    1.7 s] start collect@banana (1 core)\n", "repro [    1.7 s] start collect@cake (1 core)\n",
+        "repro [    5.8 s] done collect@cake in 4.1 s\n", "repro [    8.9 s] done collect@banana in 7.2 s\n",
+        "repro [    8.9 s] start preprocess (2 cores)\n", "repro [   20.0 s] done preprocess in 11.1 s\n",
+        "repro [   21.0 s] Data and pipelines are up to date.\n",
+    ]
+    times, cores, order, total = repro.parallel_stage_times(iter(lines), iter([0.0, 21.5]).__next__)
+    assert order == ["collect@banana", "collect@cake", "preprocess"]
+    assert times == {"collect@cake": 4.1, "collect@banana": 7.2, "preprocess": 11.1}
+    assert cores == {"collect@banana": 1, "collect@cake": 1, "preprocess": 2} and total == 21.5
