@@ -39,7 +39,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence, Set, TextIO, Tuple
+from typing import Callable, Dict, Iterable, List, Optional, Sequence, Set, TextIO, Tuple
 
 from pipeline.config import MAX_WORKERS_ENV
 from pipeline.errors import EXIT_INTERRUPTED, ArgumentParser, UserError, cli
@@ -191,6 +191,26 @@ def _lock_in_dvc_yaml_order(root: Path, order: Sequence[str]) -> None:
             data["stages"] = {s: stages[s] for s in names}
 
 
+def _stop(running: Iterable[Tuple[subprocess.Popen, float, TextIO]], grace_s: float = 5.0) -> None:
+    """Stop the stages' processes after a Ctrl-C: a terminal's Ctrl-C has reached them too,
+    so each gets ``grace_s`` to end on its own before it is sent SIGINT (DVC then stops its
+    command and commits nothing of it), and is killed if it still runs 30 s later."""
+    running = list(running)
+    deadline = time.monotonic() + grace_s
+    for proc, _, _ in running:
+        try:
+            proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGINT)
+    for proc, _, log in running:
+        try:
+            proc.wait(30.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
+
+
 def _dvc(*args: str) -> List[str]:
     return [sys.executable, "-m", "dvc", *args]
 
@@ -253,11 +273,7 @@ def run(root: Path, jobs: int, targets: Sequence[str] = (), out: TextIO = sys.st
                     path = log_dir / f"{stage}.log"
                     say(f"FAILED {stage} (exit {rc}) after {times[stage]:.1f} s; its log, {path}:\n{_tail(path)}")
     except KeyboardInterrupt:
-        for proc, _, _ in procs.values():
-            proc.send_signal(signal.SIGINT)
-        for proc, _, log in procs.values():
-            proc.wait()
-            log.close()
+        _stop(procs.values())
         raise
     if not sched.failed:
         _lock_in_dvc_yaml_order(root, graph.order)

@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import os
 import shlex
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -130,3 +133,24 @@ def test_a_failing_stage_stops_its_downstream_keeps_the_others_and_shows_its_log
     assert "FAILED bad (exit" in out.getvalue() and (root / repro.LOG_DIR / "bad.log").exists()
     lock = yaml.safe_load((root / "dvc.lock").read_text())
     assert list(lock["stages"]) == ["good"]  # the stage that ran beside it is committed
+
+
+def test_ctrl_c_stops_the_running_stage_and_keeps_what_finished(tmp_path):
+    wait = "import time; [time.sleep(0.1) for _ in range(600)]"  # 60 s unless stopped
+    root = _project(tmp_path / "p", {"quick": _stage("quick.txt"),
+                                     "slow": {"cmd": f"{shlex.quote(sys.executable)} -c {shlex.quote(wait)}",
+                                              "deps": ["quick.txt"], "outs": ["slow.txt"]}})
+    env = dict(os.environ, PYTHONPATH=str(PROJECT_ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.repro", "--jobs", "2"], cwd=root, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines = []
+    for line in proc.stdout:  # until the slow stage has started
+        lines.append(line)
+        if "start slow" in line:
+            break
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
+    rest, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, "".join(lines) + rest
+    lock = yaml.safe_load((root / "dvc.lock").read_text())
+    assert list(lock["stages"]) == ["quick"] and not (root / "slow.txt").exists()
