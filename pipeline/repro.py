@@ -7,7 +7,8 @@ https://dvc.org/doc/command-reference/repro). This does that over the whole grap
 stage that needs to run gets its own ``dvc --wait-for-lock repro -s STAGE`` as soon as its
 upstream stages are done, with at most ``--jobs`` cores in use. The stages, their outputs,
 ``dvc.lock`` and the cache are DVC's, exactly as after ``dvc repro``. A final plain ``dvc
-repro`` checks that everything is up to date (and runs whatever is not).
+repro`` checks that everything is up to date (and runs whatever is not); when nothing needed
+to run, DVC's status said so and nothing more runs.
 
 Why: most stages already use both cores (2 trial workers, 2 training processes), but each
 leaves some idle, and starting the workers costs seconds of imports. Run alone, a training
@@ -275,7 +276,9 @@ def run(root: Path, jobs: int, targets: Sequence[str] = (), out: TextIO = sys.st
     except KeyboardInterrupt:
         _stop(procs.values())
         raise
-    if not sched.failed:
+    if not started:  # DVC's status said so already
+        say("Data and pipelines are up to date.")
+    elif not sched.failed:
         _lock_in_dvc_yaml_order(root, graph.order)
         # DVC's own check: every stage up to date (it runs whatever is not)
         check = subprocess.run(_dvc("repro", *targets), cwd=root, env=env, text=True, capture_output=True)

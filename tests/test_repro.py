@@ -120,8 +120,9 @@ def test_real_stages_side_by_side_then_up_to_date(tmp_path):
     assert list(lock["stages"]) == ["a", "b", "c"]  # dvc.yaml's order, as dvc repro writes it
     status = subprocess.run([sys.executable, "-m", "dvc", "status"], cwd=root, capture_output=True, text=True)
     assert "up to date" in status.stdout
-    again = repro.run(root, jobs=2, out=io.StringIO())
-    assert again["order"] == [] and again["failed"] == []
+    out = io.StringIO()
+    again = repro.run(root, jobs=2, out=out)
+    assert again["order"] == [] and again["failed"] == [] and "up to date" in out.getvalue()
 
 
 def test_a_failing_stage_stops_its_downstream_keeps_the_others_and_shows_its_log(tmp_path):
