@@ -26,8 +26,9 @@ the most), then dvc.yaml's order.
 
 Each stage's output goes to ``.dvc/tmp/repro/<stage>.log``; this prints a line when a stage
 starts and when it ends. When a stage fails, no new stage starts, the running ones finish
-(DVC commits them), the failed stage's log tail is printed and the exit code is 1. Ctrl-C
-stops the running stages (DVC commits nothing of an interrupted stage).
+(DVC commits them), the failed stage's log tail is printed and the exit code is 1. Ctrl-C or
+SIGTERM stops the running stages (SIGINT to each, DVC commits nothing of an interrupted stage)
+and exits 130.
 """
 
 from __future__ import annotations
@@ -192,24 +193,31 @@ def _lock_in_dvc_yaml_order(root: Path, order: Sequence[str]) -> None:
             data["stages"] = {s: stages[s] for s in names}
 
 
-def _stop(running: Iterable[Tuple[subprocess.Popen, float, TextIO]], grace_s: float = 5.0) -> None:
-    """Stop the stages' processes after a Ctrl-C: a terminal's Ctrl-C has reached them too,
-    so each gets ``grace_s`` to end on its own before it is sent SIGINT (DVC then stops its
-    command and commits nothing of it), and is killed if it still runs 30 s later."""
+def _stop(running: Iterable[Tuple[subprocess.Popen, float, TextIO]], grace_s: float = 30.0) -> None:
+    """Stop the stages after a Ctrl-C: SIGINT to each stage's process group (DVC stops its
+    command and commits nothing of it), SIGKILL to whatever still runs ``grace_s`` later."""
     running = list(running)
-    deadline = time.monotonic() + grace_s
     for proc, _, _ in running:
+        _signal_group(proc, signal.SIGINT)
+    deadline = time.monotonic() + grace_s
+    for proc, _, log in running:
         try:
             proc.wait(max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            proc.send_signal(signal.SIGINT)
-    for proc, _, log in running:
-        try:
-            proc.wait(30.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+            _signal_group(proc, signal.SIGKILL)
             proc.wait()
         log.close()
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:  # it has ended
+        pass
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def _dvc(*args: str) -> List[str]:
@@ -253,8 +261,9 @@ def run(root: Path, jobs: int, targets: Sequence[str] = (), out: TextIO = sys.st
             for stage, n in sched.launches():
                 stage_env = dict(os.environ if env is None else env, **{MAX_WORKERS_ENV: str(n)})
                 log = open(log_dir / f"{stage}.log", "w")
+                # its own process group: a Ctrl-C is forwarded by _stop, to the stage's whole tree
                 proc = subprocess.Popen(_dvc("--wait-for-lock", "repro", "-s", stage), cwd=root, env=stage_env,
-                                        stdout=log, stderr=subprocess.STDOUT, text=True)
+                                        stdout=log, stderr=subprocess.STDOUT, text=True, start_new_session=True)
                 procs[stage] = (proc, clock(), log)
                 cores[stage] = n
                 started.append(stage)
@@ -300,6 +309,10 @@ def main(argv: Optional[List[str]] = None) -> int:
                         help="cores to use (default: this machine's, %(default)s)")
     parser.add_argument("--cd", default=".", help="the DVC project (default: .)")
     args = parser.parse_args(argv)
+    # Ctrl-C and SIGTERM stop the stages (_stop), also where the shell started this with
+    # SIGINT ignored (a background job): the stages run in process groups of their own
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _interrupt)
     root = Path(args.cd)
     if not (root / "dvc.yaml").exists():
         raise FileNotFoundError(f"{root / 'dvc.yaml'}: no DVC pipeline here")

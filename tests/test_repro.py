@@ -150,7 +150,7 @@ def test_ctrl_c_stops_the_running_stage_and_keeps_what_finished(tmp_path):
         if "start slow" in line:
             break
     time.sleep(1.0)
-    os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole group
+    os.kill(proc.pid, signal.SIGINT)  # the runner alone: the stages run in groups of their own, it forwards
     rest, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, "".join(lines) + rest
     lock = yaml.safe_load((root / "dvc.lock").read_text())
