@@ -3,8 +3,9 @@ separate project directories).
 
 Fast: collect one class, and train + evaluate one model on the same blocks, twice each in
 two concurrent subprocesses; every output file must be byte-identical.  Slow: the whole
-test-profile ``dvc repro`` in two copies of the project, every file of data/, models/,
-metrics/, plots/ and reports/ compared.  PNGs carry no version metadata.
+test-profile pipeline in two copies of the project, by ``dvc repro`` and by ``python -m
+pipeline.repro``, every file of data/, models/, metrics/, plots/ and reports/ and the
+``dvc.lock`` compared.  PNGs carry no version metadata.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import pytest  # noqa: E402
 from conftest import make_blocks_dir  # noqa: E402
-from project_copy import dvc, make_copy, output_digests  # noqa: E402
+from project_copy import dvc, make_copy, output_digests, run  # noqa: E402
 
 from pipeline.config import PROJECT_ROOT, write_profiled_params  # noqa: E402
 from pipeline.evaluation.figures import save_png  # noqa: E402
@@ -109,9 +110,13 @@ def test_every_savefig_goes_through_the_one_helper():
 
 @pytest.mark.slow
 def test_whole_pipeline_is_byte_identical_across_runs(tmp_path):
+    """The second run is ``python -m pipeline.repro``: the stages side by side, one core each,
+    give the files and the ``dvc.lock`` of ``dvc repro``."""
     roots = [make_copy(tmp_path / "a"), make_copy(tmp_path / "b")]
-    for r in roots:  # one after the other: each run as alone on the machine as a user's
-        dvc(r, "repro")
+    # one after the other: each run as alone on the machine as a user's
+    dvc(roots[0], "repro")
+    run([sys.executable, "-m", "pipeline.repro", "--jobs", "2"], roots[1])
     assert _same_files(*roots, ["data", "models", "metrics", "plots", "reports"]) > 50
+    assert (roots[0] / "dvc.lock").read_bytes() == (roots[1] / "dvc.lock").read_bytes()
     for png in (roots[0] / "reports").glob("*.png"):
         assert b"Software" not in _png_text_chunks(png.read_bytes()), png
