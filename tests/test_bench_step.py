@@ -42,7 +42,8 @@ def test_the_step_flops_are_the_hand_count_for_every_member_and_window() -> None
 @pytest.mark.parametrize("arch", bench_step.ARCHS)
 def test_the_cpp_and_python_loops_dispatch_the_same_operators(arch: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """The C++ loops make the Python loops' calls (pipeline/models/native.py) when the LSTM
-    cells are ATen's calls too, and fewer with lstm_cell.cpp's kernels; the stacked ensemble
+    cells and the small products are ATen's calls too, and fewer with lstm_cell.cpp's kernels;
+    the stacked ensemble
     makes as many calls for E members and B windows as for one, at an aligned batch (a
     multiple of ensemble.ALIGNED_BATCH; any other runs member by member)."""
     if native.extension() is None:
@@ -56,6 +57,8 @@ def test_the_cpp_and_python_loops_dispatch_the_same_operators(arch: str, monkeyp
     odd = bench_step.count_step(big, *bench_step._batch(3, 5, 5, 3, M, 0))
     assert odd["operator_calls"] > 3 * cpp_small["operator_calls"]  # member by member
     kernels = native.extension().lstm_cell_exact()
+    monkeypatch.setenv(native.NO_SMALL_GEMM_ENV, "1")
+    aten_products = bench_step.count_step(big, *batch)
     monkeypatch.setenv(native.NO_CELL_KERNELS_ENV, "1")
     aten_cells = bench_step.count_step(big, *batch)
     monkeypatch.setenv(native.DISABLE_ENV, "1")
@@ -66,11 +69,15 @@ def test_the_cpp_and_python_loops_dispatch_the_same_operators(arch: str, monkeyp
         monkeypatch.delenv(native.DISABLE_ENV)
         native.extension.cache_clear()
     assert aten_cells == python
-    assert cpp["flop"] == python["flop"]
+    assert cpp["flop"] == aten_products["flop"] == python["flop"]
     if arch == "lstm" and kernels:
-        assert cpp["operator_calls"] < 0.7 * python["operator_calls"]
+        assert aten_products["operator_calls"] < 0.7 * python["operator_calls"]
     else:
-        assert cpp == python
+        assert aten_products == python
+    # small_gemm.cpp's product allocates its result (one call) where ATen's product was one
+    # call: as many calls either way; the loop saves what happens inside them (MKL's set-up,
+    # baddbmm's copy of the added term)
+    assert cpp == aten_products
     assert cpp_small["operator_calls"] == cpp["operator_calls"]
     assert cpp["flop"] == 6 * cpp_small["flop"]  # 3 members x 2 times the windows
 
@@ -96,6 +103,12 @@ def test_bench_step_reports_every_size_asked_and_the_default_batch(capsys: pytes
             assert m["cell_kernels_speedup"] == pytest.approx(m["ms_per_step_aten_cells"] / m["ms_per_step"][str(batch)])
         else:
             assert "cell_kernels_speedup" not in m
+    assert r["small_gemm"] == native.small_products()
+    for m in a["members"].values():  # the A/B of the small-product loop, at the training's batch
+        if r["small_gemm"]:
+            assert m["small_gemm_speedup"] == pytest.approx(m["ms_per_step_aten_products"] / m["ms_per_step"][str(batch)])
+        else:
+            assert "small_gemm_speedup" not in m
 
 
 def test_bench_step_refuses_bad_sizes(capsys: pytest.CaptureFixture) -> None:

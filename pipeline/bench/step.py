@@ -25,7 +25,11 @@ What the step is made of, one member at ``B = train.batch_size``:
 - for the LSTM, when ``csrc/lstm_cell.cpp``'s kernels run here, the same steps at
   ``train.batch_size`` with them off (``CUTTING_DYNAMICS_NO_CELL_KERNELS``, ATen's calls for
   the cells: the same bits), timed in turn with the rest: ``ms_per_step_aten_cells`` and
-  ``cell_kernels_speedup`` (that time over the kernels' time), per ``E``.
+  ``cell_kernels_speedup`` (that time over the kernels' time), per ``E``;
+- when ``csrc/small_gemm.cpp``'s loop runs here, the same steps at ``train.batch_size`` with
+  ATen's calls for the small products (``CUTTING_DYNAMICS_NO_SMALL_GEMM``: the same bits),
+  timed in turn with the rest: ``ms_per_step_aten_products`` and ``small_gemm_speedup``, per
+  ``E`` and arch.
 """
 
 from __future__ import annotations
@@ -91,10 +95,11 @@ def _stepper(ens: SeedEnsemble, history: torch.Tensor, future: torch.Tensor, ste
     return _timer(lambda: ens.backward_losses(history, future), steps)
 
 
-def _without_cell_kernels(timed: Callable[[], float]) -> Callable[[], float]:
-    """``timed`` with lstm_cell.cpp's kernels off (the C++ loops read the switch at each rollout)."""
+def _switched(switch: Callable[[], Any], timed: Callable[[], float]) -> Callable[[], float]:
+    """``timed`` inside ``switch()`` (native.aten_cells or native.aten_products: the C++ loops
+    read the switch at each rollout / product)."""
     def run_once() -> float:
-        with native.aten_cells():
+        with switch():
             return timed()
     return run_once
 
@@ -124,10 +129,12 @@ class _OperatorCount(TorchDispatchMode):
 def count_step(ens: SeedEnsemble, history: torch.Tensor, future: torch.Tensor) -> Dict[str, float]:
     """``{"flop": ..., "operator_calls": ...}`` of one :meth:`SeedEnsemble.backward_losses`:
     the matrix products' floating-point operations (``torch.utils.flop_counter``) and the
-    number of operators dispatched."""
+    number of operators dispatched (as the step runs, so without the products
+    ``csrc/small_gemm.cpp`` computes).  The FLOPs are counted with ATen's calls for every
+    product: the counter sees ATen's products only, and the arithmetic is the same either way."""
     ens.backward_losses(history, future)
     flops = FlopCounterMode(display=False)
-    with flops:
+    with native.aten_products(), flops:
         ens.backward_losses(history, future)
     count = _OperatorCount()
     with count:
@@ -169,6 +176,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     kernels = native.cell_kernels()
+    products = native.small_products()
     try:
         counts: Dict[str, Dict[str, float]] = {}
         cases: Dict[Any, Callable[[], float]] = {"gemm": gemm_case(9 * M, 9 * M, L * batch)}
@@ -181,8 +189,11 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
                 for B in sizes if E in members else [batch]:
                     cases[(arch, E, B)] = _stepper(ens, *_batch(E, B, L, H, M, B), steps)
                 if arch == "lstm" and kernels and E in members:
-                    cases[(arch, E, "aten_cells")] = _without_cell_kernels(
-                        _stepper(ens, *_batch(E, batch, L, H, M, batch), steps))
+                    cases[(arch, E, "aten_cells")] = _switched(
+                        native.aten_cells, _stepper(ens, *_batch(E, batch, L, H, M, batch), steps))
+                if products and E in members:
+                    cases[(arch, E, "aten_products")] = _switched(
+                        native.aten_products, _stepper(ens, *_batch(E, batch, L, H, M, batch), steps))
         best = fastest(cases, repeats)
     finally:
         torch.set_num_threads(threads)
@@ -190,7 +201,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     result: Dict[str, Any] = {
         "history_blocks": L, "horizon": H, "block_size": M, "batch_size": batch, "threads": 1,
         "steps": steps, "repeats": repeats, "cpp_loops": native.extension() is not None,
-        "cell_kernels": kernels,
+        "cell_kernels": kernels, "small_gemm": products,
         "gemm_gflops": rate, "archs": {},
     }
     for arch in archs:
@@ -213,6 +224,9 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
             if (arch, E, "aten_cells") in best:
                 aten = 1e3 * best[(arch, E, "aten_cells")]
                 per["members"][str(E)].update(ms_per_step_aten_cells=aten, cell_kernels_speedup=aten / ms[batch])
+            if (arch, E, "aten_products") in best:
+                aten = 1e3 * best[(arch, E, "aten_products")]
+                per["members"][str(E)].update(ms_per_step_aten_products=aten, small_gemm_speedup=aten / ms[batch])
         result["archs"][arch] = per
     return result
 
@@ -220,7 +234,8 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
 def describe(r: Dict[str, Any]) -> str:
     lines = [f"training step (fused forward + backward, L={r['history_blocks']}, H={r['horizon']}, "
              f"M={r['block_size']}, 1 thread, {'C++' if r['cpp_loops'] else 'Python'} loops"
-             f"{', cell kernels' if r.get('cell_kernels') else ''}); "
+             f"{', cell kernels' if r.get('cell_kernels') else ''}"
+             f"{', small-product loop' if r.get('small_gemm') else ''}); "
              f"bmm of the largest product: {r['gemm_gflops']:.0f} GFLOP/s"]
     for arch, a in r["archs"].items():
         lines.append(f"  {arch}: {a['mflop_per_member_step']:.1f} MFLOP and {a['operator_calls']} operator calls per "
@@ -233,4 +248,7 @@ def describe(r: Dict[str, Any]) -> str:
             if "cell_kernels_speedup" in m:
                 lines.append(f"      B={r['batch_size']} with ATen's calls for the cells: {m['ms_per_step_aten_cells']:.2f} ms "
                              f"(the cell kernels: x{m['cell_kernels_speedup']:.2f})")
+            if "small_gemm_speedup" in m:
+                lines.append(f"      B={r['batch_size']} with ATen's calls for the small products: "
+                             f"{m['ms_per_step_aten_products']:.2f} ms (the loop: x{m['small_gemm_speedup']:.2f})")
     return "\n".join(lines)

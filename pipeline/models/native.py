@@ -13,9 +13,16 @@ whose kernels reproduce ATen's own (SLEEF's exp in the sigmoid at the dispatched
 width, MKL VML's tanh, FMA in addcmul where ATen's kernels have it) and are checked against
 ATen once per process: where they differ (another CPU family, a torch without MKL) the ATen
 calls run.  So every path gives the same bits (``tests/test_native.py``) and no file depends
-on which ran.  The build also holds ``csrc/adam.cpp``, the training optimizer's update in one
-loop per parameter (:mod:`pipeline.models.optimizer`, checked against ``torch.optim.Adam``).  Without a compiler, or with ``CUTTING_DYNAMICS_NO_CPP=1``, the Python loops run;
-with ``CUTTING_DYNAMICS_NO_CELL_KERNELS=1`` the C++ loops make ATen's calls for the cells too.
+on which ran.  The small products of each recurrent step (``bmm`` / ``baddbmm`` of a layer's
+weights on a step's activations in training, ``addmm`` in a decision's recursive steps) are
+``csrc/small_gemm.cpp``'s register-blocked loop, which sums each element in MKL's order at
+these sizes (over k in order, one FMA per term, then the added term) and is checked against
+ATen once per shape: −9 % of a training step (``bench step``).  The build also holds
+``csrc/adam.cpp``, the training optimizer's update in one loop per parameter
+(:mod:`pipeline.models.optimizer`, checked against ``torch.optim.Adam``).  Without a
+compiler, or with ``CUTTING_DYNAMICS_NO_CPP=1``, the Python loops run;
+with ``CUTTING_DYNAMICS_NO_CELL_KERNELS=1`` the C++ loops make ATen's calls for the cells too, with
+``CUTTING_DYNAMICS_NO_SMALL_GEMM=1`` for the products.
 
 The build lives in ``TORCH_EXTENSIONS_DIR`` (default ``~/.cache/torch_extensions``) under a
 name made from the sources' hash, compiled from a copy of them there: every clone and run
@@ -40,9 +47,10 @@ log = logging.getLogger(__name__)
 
 CODE_DEPS = ("csrc",)  # pipeline.dvcgen: the sources compiled here are code of every stage that imports this
 CSRC = Path(__file__).with_name("csrc")
-SOURCES = ("loops.h", "lstm_cell.cpp", "fused_rollout.cpp", "lstm_fast.cpp", "adam.cpp", "bindings.cpp")
+SOURCES = ("loops.h", "lstm_cell.cpp", "small_gemm.cpp", "fused_rollout.cpp", "lstm_fast.cpp", "adam.cpp", "bindings.cpp")
 DISABLE_ENV = "CUTTING_DYNAMICS_NO_CPP"
 NO_CELL_KERNELS_ENV = "CUTTING_DYNAMICS_NO_CELL_KERNELS"  # read by csrc/lstm_cell.cpp at each rollout
+NO_SMALL_GEMM_ENV = "CUTTING_DYNAMICS_NO_SMALL_GEMM"  # read by csrc/small_gemm.cpp at each product
 
 
 @contextlib.contextmanager
@@ -64,6 +72,19 @@ def aten_cells() -> contextlib.AbstractContextManager:
     """Inside the block the C++ loops make ATen's calls for the LSTM cells instead of
     ``csrc/lstm_cell.cpp``'s kernels (the same bits: the benchmarks' A/B of the kernels)."""
     return env_switch(NO_CELL_KERNELS_ENV)
+
+
+def aten_products() -> contextlib.AbstractContextManager:
+    """Inside the block the C++ loops make ATen's calls for the rollouts' small products
+    instead of ``csrc/small_gemm.cpp``'s loop (the same bits: the benchmarks' A/B of the loop)."""
+    return env_switch(NO_SMALL_GEMM_ENV)
+
+
+def small_products() -> bool:
+    """Whether ``csrc/small_gemm.cpp``'s loop computes a training step's recurrent product
+    here (an LSTM layer's ``W_hh h`` at batch 64: built, AVX-512, MKL's bits)."""
+    ext = extension()
+    return ext is not None and bool(ext.small_gemm_runs(36, 9, 64, "full", True))
 
 
 def cell_kernels() -> bool:

@@ -5,9 +5,12 @@
 // and each one called from Python costs its interpreter and binding overhead on top of
 // ATen's.  These functions make the same ATen calls, in the same order and with the same
 // arguments, as Rollout.forward / Rollout.backward, except the LSTM cells' elementwise
-// updates, which lstm_cell.cpp does in one loop each with ATen's rounding: the results are
-// the same bits (tests/test_native.py).  Any change here must be mirrored in fused.py, which stays the
-// reference (and the path used where no C++ compiler is available).
+// updates, which lstm_cell.cpp does in one loop each with ATen's rounding, and the products of
+// the history and of each step (gemm::), which small_gemm.cpp computes in MKL's order where
+// that is checked to hold: the results are the same bits (tests/test_native.py).  The weight
+// gradients' products (k = the steps' windows) are MKL's, which blocks those sums its own way.
+// Any change here must be mirrored in fused.py, which stays the reference (and the path used
+// where no C++ compiler is available).
 #include "loops.h"
 
 namespace {
@@ -50,15 +53,15 @@ std::tuple<Tensor, std::shared_ptr<Saved>> forward(
   // the history's encoder, all L blocks at once (columns t*B + b)
   Tensor x_hist = history.reshape({E, B, L, 9 * M}).permute({0, 3, 2, 1}).reshape({E, 9 * M, L * B});
   s->enc_hist.push_back(x_hist);
-  for (auto& wb : enc) s->enc_hist.push_back(at::tanh(at::baddbmm(wb.second, wb.first, s->enc_hist.back())));
-  Tensor gx0 = at::baddbmm(bias[0], w_ih[0], s->enc_hist.back()).view({E, -1, L, B}).permute({2, 0, 1, 3}).contiguous();
+  for (auto& wb : enc) s->enc_hist.push_back(at::tanh(gemm::baddbmm(wb.second, wb.first, s->enc_hist.back())));
+  Tensor gx0 = gemm::baddbmm(bias[0], w_ih[0], s->enc_hist.back()).view({E, -1, L, B}).permute({2, 0, 1, 3}).contiguous();
   Tensor c_fed;
   if (H > 1) {
     Tensor f_r = future_f_r.slice(2, 0, H - 1).permute({0, 2, 3, 4, 1});  // E x (H-1) x M x 3 x B
     Tensor f_s = history.select(2, -1).slice(3, fs_start, fs_stop).permute({0, 2, 3, 1}).unsqueeze(1).expand_as(f_r);
     Tensor x_fed = at::cat({at::zeros_like(f_r), f_s, f_r}, 3);  // E x (H-1) x M x 9 x B
     x_fed = x_fed.reshape({E, H - 1, 9 * M, B}).permute({0, 2, 1, 3}).reshape({E, 9 * M, (H - 1) * B});
-    c_fed = at::baddbmm(enc[0].second, enc[0].first, x_fed).view({E, -1, H - 1, B}).permute({2, 0, 1, 3}).contiguous();
+    c_fed = gemm::baddbmm(enc[0].second, enc[0].first, x_fed).view({E, -1, H - 1, B}).permute({2, 0, 1, 3}).contiguous();
     s->x_fed = x_fed;
   }
 
@@ -78,10 +81,10 @@ std::tuple<Tensor, std::shared_ptr<Saved>> forward(
     Tensor inp;
     if (t >= L) {
       const int64_t j = t - L;
-      Tensor a = at::tanh(at::baddbmm(c_fed.select(0, j), w_dp, preds.back()));
+      Tensor a = at::tanh(gemm::baddbmm(c_fed.select(0, j), w_dp, preds.back()));
       s->enc_fed[0].push_back(a);
       for (int64_t i = 1; i < ne; ++i) {
-        a = at::tanh(at::baddbmm(enc[i].second, enc[i].first, a));
+        a = at::tanh(gemm::baddbmm(enc[i].second, enc[i].first, a));
         s->enc_fed[i].push_back(a);
       }
       inp = a;
@@ -90,10 +93,10 @@ std::tuple<Tensor, std::shared_ptr<Saved>> forward(
       s->h_prev[k].push_back(hs[k]);
       Tensor pre;
       if (k == 0 && t < L) {
-        pre = at::baddbmm(gx0.select(0, t), w_hh[0], hs[0]);
+        pre = gemm::baddbmm(gx0.select(0, t), w_hh[0], hs[0]);
       } else {
         if (k > 0) s->cell_in[k].push_back(inp);
-        pre = at::baddbmm(at::baddbmm(bias[k], w_ih[k], inp), w_hh[k], hs[k]);
+        pre = gemm::baddbmm(gemm::baddbmm(bias[k], w_ih[k], inp), w_hh[k], hs[k]);
       }
       if (lstm && fast) {  // the same bits in one loop (lstm_cell.cpp)
         s->c_prev[k].push_back(cs[k]);
@@ -122,7 +125,7 @@ std::tuple<Tensor, std::shared_ptr<Saved>> forward(
       Tensor u = inp;
       s->dec_io[0].push_back(u);
       for (int64_t i = 0; i < nd; ++i) {
-        u = at::baddbmm(dec[i].second, dec[i].first, u);
+        u = gemm::baddbmm(dec[i].second, dec[i].first, u);
         if (i < nd - 1) u = u.tanh_();
         s->dec_io[i + 1].push_back(u);
       }
@@ -197,7 +200,7 @@ TensorList backward(const std::shared_ptr<Saved>& sp, Tensor grad_preds, const T
       for (int64_t i = nd - 1; i >= 0; --i) {
         if (i < nd - 1) d = d * dec_d[i].select(0, h_idx);
         d_dec[i][h_idx] = d;
-        d = at::bmm(dec_w_t[i], d);
+        d = gemm::bmm(dec_w_t[i], d);
       }
       dh[top] = dh[top] + d;
     }
@@ -218,17 +221,17 @@ TensorList backward(const std::shared_ptr<Saved>& sp, Tensor grad_preds, const T
         d_pre = dh[k] * dtanh[k].select(0, t);
       }
       d_cell[k][t] = d_pre;
-      dh[k] = at::bmm(w_hh_t[k], d_pre);
-      if (k > 0) dh[k - 1] = at::baddbmm(dh[k - 1], w_ih_t[k], d_pre);
+      dh[k] = gemm::bmm(w_hh_t[k], d_pre);
+      if (k > 0) dh[k - 1] = gemm::baddbmm(dh[k - 1], w_ih_t[k], d_pre);
     }
     d_fb = Tensor();
     if (t >= L) {  // back through the fed-back block's encoder to the previous prediction
       const int64_t j = t - L;
-      Tensor d = at::bmm(w_ih_t[0], d_cell[0][t]);
+      Tensor d = gemm::bmm(w_ih_t[0], d_cell[0][t]);
       for (int64_t i = ne - 1; i >= 0; --i) {
         d = d.mul_(enc_fed_d[i].select(0, j));
         d_enc_fed[i][j] = d;
-        d = at::bmm(i ? enc_w_t[i] : w_dp_t, d);
+        d = gemm::bmm(i ? enc_w_t[i] : w_dp_t, d);
       }
       d_fb = d;
     }
@@ -236,12 +239,12 @@ TensorList backward(const std::shared_ptr<Saved>& sp, Tensor grad_preds, const T
 
   TensorList grads;
   // encoder: the history's L steps at once, then the fed-back steps' gradients
-  Tensor d = at::bmm(w_ih_t[0], at::cat(TensorList(d_cell[0].begin(), d_cell[0].begin() + L), 2));
+  Tensor d = gemm::bmm(w_ih_t[0], at::cat(TensorList(d_cell[0].begin(), d_cell[0].begin() + L), 2));
   TensorList d_enc_hist(ne);
   for (int64_t i = ne - 1; i >= 0; --i) {
     d = d.mul_(one_minus_sq(s.enc_hist[i + 1]));
     d_enc_hist[i] = d;
-    if (i) d = at::bmm(enc_w_t[i], d);
+    if (i) d = gemm::bmm(enc_w_t[i], d);
   }
   Tensor x_fed;
   if (H > 1) {

@@ -66,6 +66,18 @@ std::tuple<Tensor, Tensor> backward(const Tensor& dh, const Tensor& dc, const Te
                                     const Tensor& coef_h, const Tensor& forget, int64_t t, int64_t n);
 }  // namespace cell
 
+// small_gemm.cpp: at::bmm(A, B), at::baddbmm(C, A, B) (float32, E x m x k by E x k x n, C
+// E x m x n or a bias E x m x 1), at::addmm(C, A, B) and at::addmm_out(out, C, A, B) (out may
+// be C: addmm_), the same bits, in one loop where that is checked to hold (else ATen's call).
+namespace gemm {
+Tensor bmm(const Tensor& A, const Tensor& B);
+Tensor baddbmm(const Tensor& C, const Tensor& A, const Tensor& B);
+Tensor addmm(const Tensor& C, const Tensor& A, const Tensor& B);
+Tensor& addmm_out(Tensor& out, const Tensor& C, const Tensor& A, const Tensor& B);
+// whether the loop (not ATen's call) computes that shape here; add: none | full | column
+bool runs(int64_t m, int64_t k, int64_t n, const std::string& add, bool batched);
+}  // namespace gemm
+
 // fused_rollout.cpp: pipeline.models.fused.Rollout's forward and backward.
 std::tuple<Tensor, std::shared_ptr<Saved>> forward(
     int64_t ne, const std::string& cell, int64_t layers, int64_t nd, const Tensor& history,

@@ -1,7 +1,8 @@
 // The LSTM's inference fast path in C++ (pipeline/models/lstm.py: LSTMDynamics._wavefront
 // and LSTMDynamics.fast_steps): the MPC encodes its history and rolls its candidates out
 // with these at every decision.  The same ATen calls in the same order as the Python
-// methods, on the same buffers, or lstm_cell.cpp's kernels for the cell updates: the same bits
+// methods, on the same buffers, or lstm_cell.cpp's kernels for the cell updates and
+// small_gemm.cpp's loop for the recursive steps' products: the same bits
 // (tests/test_native.py).  Any change here
 // must be mirrored in lstm.py, which stays the reference and the fallback.
 #include "loops.h"
@@ -59,13 +60,14 @@ std::tuple<TensorList, TensorList> lstm_fast_steps(
   Tensor gates = gates_all;
   const bool fast = gates_all.scalar_type() == at::kFloat && gates_all.is_contiguous() && cell::exact_for(3 * n * K);
   for (int64_t j = start; j < stop; ++j) {
-    Tensor a = (j == start && first.has_value()) ? *first : at::addmm(held, w_fb, slots[j + in_off]);
+    Tensor a = (j == start && first.has_value()) ? *first : gemm::addmm(held, w_fb, slots[j + in_off]);
     Tensor x = a.tanh_();
     for (int64_t layer = 0; layer < layers; ++layer) {
       if (hs[layer].size(1) == K) {  // the same sums as addmm(addmm(b, W_hh h), W_ih x), in the buffer
-        at::addmm_out(gates, gates_bias[layer], w_hh[layer], hs[layer]).addmm_(w_ih[layer], x);
+        gemm::addmm_out(gates, gates_bias[layer], w_hh[layer], hs[layer]);
+        gemm::addmm_out(gates, gates, w_ih[layer], x);
       } else {  // a batch-1 state broadcast against the K columns of x
-        at::addmm_out(gates, at::addmm(b[layer], w_hh[layer], hs[layer]), w_ih[layer], x);
+        gemm::addmm_out(gates, gemm::addmm(b[layer], w_hh[layer], hs[layer]), w_ih[layer], x);
       }
       Tensor h_new;
       const Tensor& cp = cs[layer];
