@@ -1,15 +1,16 @@
-// The rollout loops' small batched products (bmm / baddbmm of a step's E x m x k weights on
-// its E x k x B activations) in one register-blocked loop, without ATen's dispatch, MKL's
-// set-up and baddbmm's copy of the added term into the result: at the paper's sizes each of
-// these ~90 products per training step takes 3-20 us in ATen for 0.1-6 us of arithmetic
-// (pipeline.bench step).
+// The rollout loops' small products in one register-blocked loop, without ATen's dispatch,
+// MKL's set-up and baddbmm's copy of the added term into the result: in training the bmm /
+// baddbmm of a step's E x m x k weights on its E x k x B activations (and the history's
+// encoder), in an MPC decision the addmm of the recursive steps.  At the paper's sizes ATen
+// takes 3-20 us for each of these for 0.1-6 us of arithmetic (pipeline.bench step).
 //
 // The bits are MKL's: at these sizes MKL's sgemm accumulates each output element over k in
 // order, one fused multiply-add per term from zero, then adds the beta = 1 term (measured on
 // this machine for every shape of the rollouts).  This loop does exactly that.  Because that
 // is an observation about one library on one CPU and not a contract, each (m, k, n, added
-// term) is checked once per process against ATen itself on random data; a shape that
-// differs, a CPU without AVX-512 or a float64 tensor takes ATen's call.
+// term, batched or not, threads) is checked once per process against ATen itself on random
+// data; a shape that differs, a non-dense operand, a CPU without AVX-512 or a float64 tensor
+// takes ATen's call.
 #include "loops.h"
 
 #include <ATen/CPUGeneratorImpl.h>
