@@ -21,9 +21,12 @@ SHAPES = [(36, 9, 64), (9, 36, 64), (36, 90, 64), (90, 36, 64), (90, 30, 64), (3
           (36, 90, 256), (36, 9, 25), (90, 39, 25), (36, 9, 1000), (36, 9, 37), (30, 30, 5), (36, 9, 1)]
 
 
-def _avx512() -> bool:
+def _measured_kind_of_cpu() -> bool:
+    """An AMD x86-64 with AVX-512, where MKL's order was measured (another vendor's MKL
+    kernels may order the sums otherwise: then the check leaves the products to ATen)."""
     cpuinfo = Path("/proc/cpuinfo")
-    return platform.machine() == "x86_64" and cpuinfo.exists() and " avx512f" in cpuinfo.read_text()
+    text = cpuinfo.read_text() if cpuinfo.exists() else ""
+    return platform.machine() == "x86_64" and "AuthenticAMD" in text and " avx512f" in text
 
 
 @pytest.fixture(scope="module")
@@ -64,8 +67,9 @@ def test_layouts_the_loop_does_not_take_go_to_aten(ext):
     assert torch.equal(ext.small_bmm(A.double(), B.double()), torch.bmm(A.double(), B.double()))
 
 
-@pytest.mark.skipif(not _avx512() or not torch.backends.mkl.is_available(),
-                    reason="the loop is AVX-512 and reproduces MKL's order; elsewhere ATen's calls run")
+@pytest.mark.skipif(not _measured_kind_of_cpu() or not torch.backends.mkl.is_available(),
+                    reason="the loop is AVX-512 and reproduces MKL's order as measured on AMD; elsewhere the "
+                           "check may leave the products to ATen")
 def test_the_loop_runs_for_the_rollouts_shapes_here(ext):
     """On this kind of machine the loop passes its check for the products of a training step
     (batched over the seeds) and of a decision (matrices): else each is ATen's call, the same
