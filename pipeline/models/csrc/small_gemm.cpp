@@ -2,7 +2,8 @@
 // MKL's set-up and baddbmm's copy of the added term into the result: in training the bmm /
 // baddbmm of a step's E x m x k weights on its E x k x B activations (and the history's
 // encoder), in an MPC decision the addmm of the recursive steps.  At the paper's sizes ATen
-// takes 3-20 us for each of these for 0.1-6 us of arithmetic (pipeline.bench step).
+// takes 4 us for a 3-seed 36 x 9 by 9 x 64 product (~1.3 us of arithmetic at MKL's rate) and
+// 19 us for a 90 x 36 by 36 x 64 one (~13 us): the rest is set-up and copies.
 //
 // The bits are MKL's: at these sizes MKL's sgemm accumulates each output element over k in
 // order, one fused multiply-add per term from zero, then adds the beta = 1 term (measured on
