@@ -103,7 +103,7 @@ def test_bench_step_reports_every_size_asked_and_the_default_batch(capsys: pytes
             assert m["cell_kernels_speedup"] == pytest.approx(m["ms_per_step_aten_cells"] / m["ms_per_step"][str(batch)])
         else:
             assert "cell_kernels_speedup" not in m
-    assert r["small_gemm"] == native.small_products()
+    assert r["small_gemm"] == native.small_products(batch)
     for m in a["members"].values():  # the A/B of the small-product loop, at the training's batch
         if r["small_gemm"]:
             assert m["small_gemm_speedup"] == pytest.approx(m["ms_per_step_aten_products"] / m["ms_per_step"][str(batch)])

@@ -176,7 +176,7 @@ def run(args: argparse.Namespace) -> Dict[str, Any]:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     kernels = native.cell_kernels()
-    products = native.small_products()
+    products = native.small_products(batch)
     try:
         counts: Dict[str, Dict[str, float]] = {}
         cases: Dict[Any, Callable[[], float]] = {"gemm": gemm_case(9 * M, 9 * M, L * batch)}

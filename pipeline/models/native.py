@@ -80,11 +80,12 @@ def aten_products() -> contextlib.AbstractContextManager:
     return env_switch(NO_SMALL_GEMM_ENV)
 
 
-def small_products() -> bool:
+def small_products(batch: int = 64) -> bool:
     """Whether ``csrc/small_gemm.cpp``'s loop computes a training step's recurrent product
-    here (an LSTM layer's ``W_hh h`` at batch 64: built, AVX-512, MKL's bits)."""
+    here: a paper-size LSTM layer's ``W_hh h`` (3 seeds' ``36 x 9`` weights) on ``batch``
+    windows (built, AVX-512, MKL's bits)."""
     ext = extension()
-    return ext is not None and bool(ext.small_gemm_runs(36, 9, 64, "full", True))
+    return ext is not None and bool(ext.small_gemm_runs(36, 9, batch, "full", True))
 
 
 def cell_kernels() -> bool:

@@ -130,7 +130,7 @@ bool addable(const Tensor& C, int64_t m, int64_t n) {
 }
 
 // whether the loop gives ATen's bits for this shape here (checked once per shape, call and
-// thread count): against at::baddbmm / at::bmm (batched) or at::addmm / at::mm (matrices)
+// thread count): against at::baddbmm / at::bmm (batched) or at::addmm (matrices)
 bool exact(int64_t m, int64_t k, int64_t n, Add add, bool batched) {
   static std::mutex mu;
   static std::map<std::tuple<int64_t, int64_t, int64_t, int, bool, int>, bool> known;
@@ -138,6 +138,7 @@ bool exact(int64_t m, int64_t k, int64_t n, Add add, bool batched) {
   std::lock_guard<std::mutex> hold(mu);
   auto it = known.find(key);
   if (it != known.end()) return it->second;
+  if (!batched && add == Add::kNone) return false;  // the matrix products here are all addmm: no at::mm to match
   auto gen = at::make_generator<at::CPUGeneratorImpl>(20261221);  // not the global generator: training's draws stay
   bool same = true;
   for (int trial = 0; trial < 2 && same; ++trial) {
@@ -149,9 +150,9 @@ bool exact(int64_t m, int64_t k, int64_t n, Add add, bool batched) {
     } else {
       for (int64_t e = 0; e < 2 && same; ++e) {
         Tensor a = A[e], b = B[e], out = at::empty({m, n}, A.options());
-        Tensor c = pc ? C[e] : Tensor();
-        run_into(1, a, 0, b, 0, pc ? &c : nullptr, 0, out.data_ptr<float>(), 0, n);
-        same = at::equal(out, pc ? at::addmm(c, a, b) : at::mm(a, b));
+        Tensor c = C[e];
+        run_into(1, a, 0, b, 0, &c, 0, out.data_ptr<float>(), 0, n);
+        same = at::equal(out, at::addmm(c, a, b));
       }
     }
   }
@@ -198,7 +199,6 @@ Tensor& addmm_out(Tensor& out, const Tensor& C, const Tensor& A, const Tensor& B
 
 bool runs(int64_t m, int64_t k, int64_t n, const std::string& add, bool batched) {
   TORCH_CHECK(add == "none" || add == "full" || add == "column", "small_gemm_runs: add must be none | full | column");
-  if (batched == false && add == "none") return false;  // no at::mm here: the rollouts always add
   const Add kind = add == "none" ? Add::kNone : (add == "full" ? Add::kFull : Add::kColumn);
   return n > 1 && enabled() && exact(m, k, n, kind, batched);
 }
