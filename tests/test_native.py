@@ -42,9 +42,9 @@ def _python_only(monkeypatch) -> None:
 
 
 def _train_step(ens: SeedEnsemble, history, future, loss: bool):
-    E, B, H, _, _ = future.shape
+    E, B, H, blocks, _ = future.shape
     f_r, dp = future[..., 6:9], future[..., :3]
-    target = dp.reshape(E, B, H, 3 * M).permute(0, 2, 3, 1) if loss else None
+    target = dp.reshape(E, B, H, 3 * blocks).permute(0, 2, 3, 1) if loss else None
     ctx = _DirectContext()
     with torch.no_grad():
         out = ens._fused(history, f_r, target, None, ctx)
@@ -75,6 +75,29 @@ def test_training_rollout_cpp_equals_python_bit_for_bit(arch, L, H, loss, monkey
     assert len(grads_py) == len(grads_cpp) == len(list(ens.weights))
     for a, b in zip(grads_py, grads_cpp):
         assert a.shape == b.shape and torch.equal(a, b)
+
+
+@needs_compiler
+@pytest.mark.parametrize("arch", ["lstm", "rnn"])
+@pytest.mark.parametrize("B", [64, 22])
+def test_training_rollout_at_the_papers_sizes_cpp_equals_python(arch, B, monkeypatch):
+    """M = 10, L = H = 5, 3 seeds, the batch and a partial last batch: the sizes at which
+    small_gemm.cpp's loop and the cell kernels run in training (the test above's M = 4 and
+    B = 6 are below the loop's column blocks and the kernels' vector widths)."""
+    assert native.extension() is not None
+    members = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        members.append(build_model(arch, 10))
+    ens = SeedEnsemble(members)
+    g = torch.Generator().manual_seed(2)
+    history, future = torch.randn(3, B, 5, 10, 9, generator=g), torch.randn(3, B, 5, 10, 9, generator=g)
+    out_cpp, grads_cpp = _train_step(ens, history, future, True)
+    _python_only(monkeypatch)
+    out_py, grads_py = _train_step(ens, history, future, True)
+    assert torch.equal(out_py, out_cpp)
+    for a, b in zip(grads_py, grads_cpp):
+        assert torch.equal(a, b)
 
 
 @needs_compiler
