@@ -82,8 +82,8 @@ def test_training_rollout_cpp_equals_python_bit_for_bit(arch, L, H, loss, monkey
 @pytest.mark.parametrize("B", [64, 22])
 def test_training_rollout_at_the_papers_sizes_cpp_equals_python(arch, B, monkeypatch):
     """M = 10, L = H = 5, 3 seeds, the batch and a partial last batch: the sizes at which
-    small_gemm.cpp's loop and the cell kernels run in training (the test above's M = 4 and
-    B = 6 are below the loop's column blocks and the kernels' vector widths)."""
+    small_gemm.cpp's loop and the cell kernels run in training on full column blocks and vectors
+    (the test above's M = 4 and B = 6 reach only their masked and scalar remainders)."""
     assert native.extension() is not None
     members = []
     for seed in range(3):
@@ -96,6 +96,7 @@ def test_training_rollout_at_the_papers_sizes_cpp_equals_python(arch, B, monkeyp
     _python_only(monkeypatch)
     out_py, grads_py = _train_step(ens, history, future, True)
     assert torch.equal(out_py, out_cpp)
+    assert len(grads_py) == len(grads_cpp) == len(list(ens.weights))
     for a, b in zip(grads_py, grads_cpp):
         assert torch.equal(a, b)
 
