@@ -26,11 +26,11 @@ needs_compiler = pytest.mark.skipif(shutil.which("c++") is None and shutil.which
                                     reason="no C++ compiler: the Python loops are the only path")
 
 
-def _ensemble(arch: str, E: int, dtype: torch.dtype) -> SeedEnsemble:
+def _ensemble(arch: str, E: int, dtype: torch.dtype, blocks: int = M) -> SeedEnsemble:
     members = []
     for seed in range(E):
         torch.manual_seed(seed)
-        m = build_model(arch, M)
+        m = build_model(arch, blocks)
         if arch == "lstm_dl":  # its output layer starts at zero: give the residual a gradient
             torch.nn.init.normal_(m.output_layer.weight, std=0.3)
         members.append(m.to(dtype))
@@ -54,20 +54,10 @@ def _train_step(ens: SeedEnsemble, history, future, loss: bool):
     return out, grads
 
 
-@needs_compiler
-def test_the_extension_builds():
-    assert native.extension() is not None, "the C++ rollout loops did not build (see the log's warning)"
-
-
-@needs_compiler
-@pytest.mark.parametrize("arch", ["lstm", "lstm_dl", "rnn"])
-@pytest.mark.parametrize("L,H", [(2, 1), (3, 4)])
-@pytest.mark.parametrize("loss", [True, False])
-def test_training_rollout_cpp_equals_python_bit_for_bit(arch, L, H, loss, monkeypatch):
+def _assert_cpp_equals_python(ens: SeedEnsemble, history, future, loss: bool, monkeypatch) -> None:
+    """One training step through the C++ loops, then through the Python loops: the same
+    predictions (or losses) and every weight gradient, bit for bit."""
     assert native.extension() is not None
-    ens = _ensemble(arch, 2, torch.float32)
-    g = torch.Generator().manual_seed(1)
-    history, future = torch.randn(2, 6, L, M, 9, generator=g), torch.randn(2, 6, H, M, 9, generator=g)
     out_cpp, grads_cpp = _train_step(ens, history, future, loss)
     _python_only(monkeypatch)
     out_py, grads_py = _train_step(ens, history, future, loss)
@@ -78,27 +68,32 @@ def test_training_rollout_cpp_equals_python_bit_for_bit(arch, L, H, loss, monkey
 
 
 @needs_compiler
+def test_the_extension_builds():
+    assert native.extension() is not None, "the C++ rollout loops did not build (see the log's warning)"
+
+
+@needs_compiler
+@pytest.mark.parametrize("arch", ["lstm", "lstm_dl", "rnn"])
+@pytest.mark.parametrize("L,H", [(2, 1), (3, 4)])
+@pytest.mark.parametrize("loss", [True, False])
+def test_training_rollout_cpp_equals_python_bit_for_bit(arch, L, H, loss, monkeypatch):
+    ens = _ensemble(arch, 2, torch.float32)
+    g = torch.Generator().manual_seed(1)
+    history, future = torch.randn(2, 6, L, M, 9, generator=g), torch.randn(2, 6, H, M, 9, generator=g)
+    _assert_cpp_equals_python(ens, history, future, loss, monkeypatch)
+
+
+@needs_compiler
 @pytest.mark.parametrize("arch", ["lstm", "rnn"])
 @pytest.mark.parametrize("B", [64, 22])
 def test_training_rollout_at_the_papers_sizes_cpp_equals_python(arch, B, monkeypatch):
     """M = 10, L = H = 5, 3 seeds, the batch and a partial last batch: the sizes at which
     small_gemm.cpp's loop and the cell kernels run in training on full column blocks and vectors
     (the test above's M = 4 and B = 6 reach only their masked and scalar remainders)."""
-    assert native.extension() is not None
-    members = []
-    for seed in range(3):
-        torch.manual_seed(seed)
-        members.append(build_model(arch, 10))
-    ens = SeedEnsemble(members)
+    ens = _ensemble(arch, 3, torch.float32, blocks=10)
     g = torch.Generator().manual_seed(2)
     history, future = torch.randn(3, B, 5, 10, 9, generator=g), torch.randn(3, B, 5, 10, 9, generator=g)
-    out_cpp, grads_cpp = _train_step(ens, history, future, True)
-    _python_only(monkeypatch)
-    out_py, grads_py = _train_step(ens, history, future, True)
-    assert torch.equal(out_py, out_cpp)
-    assert len(grads_py) == len(grads_cpp) == len(list(ens.weights))
-    for a, b in zip(grads_py, grads_cpp):
-        assert torch.equal(a, b)
+    _assert_cpp_equals_python(ens, history, future, True, monkeypatch)
 
 
 @needs_compiler
