@@ -49,6 +49,12 @@ def dvc(root: Path, *args: str, check: bool = True) -> subprocess.CompletedProce
     return run([sys.executable, "-m", "dvc", *args], root, check=check)
 
 
+def repro_side_by_side(root: Path) -> subprocess.CompletedProcess:
+    """``python -m pipeline.repro --jobs 2``: every stage by its own ``dvc repro -s``, two at a
+    time, then ``dvc repro`` on the whole graph, which must find it up to date."""
+    return run([sys.executable, "-m", "pipeline.repro", "--jobs", "2"], root)
+
+
 def import_everything(root: Path) -> None:
     """Import every module of ``pipeline`` from the copy with bytecode writing on."""
     run([sys.executable, "-c", IMPORT_ALL], root)
@@ -70,3 +76,8 @@ def output_digests(root: Path, dirs: Sequence[str] = OUTPUTS) -> Dict[str, str]:
 def ran_stages(dvc_output: str) -> List[str]:
     """The stages a ``dvc repro`` output says it ran."""
     return [line.split("'")[1] for line in dvc_output.splitlines() if line.startswith("Running stage '")]
+
+
+def done_stages(repro_output: str) -> List[str]:
+    """The stages a ``python -m pipeline.repro`` output says it ran and finished."""
+    return [line.split("] done ", 1)[1].split(" in ")[0] for line in repro_output.splitlines() if "] done " in line]

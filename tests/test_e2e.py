@@ -1,11 +1,17 @@
-"""End to end: ``dvc repro`` on a copy of the project with the small test profile, run the
-way a user runs it (Python's defaults: bytecode writing on)."""
+"""End to end: the whole pipeline from nothing on a copy of the project with the small test
+profile, run the way a user runs it (Python's defaults: bytecode writing on).
+
+The run is ``python -m pipeline.repro --jobs 2`` (each stage its own ``dvc repro -s``, two at a
+time; it ends with a ``dvc repro`` of the whole graph that must find every stage up to date),
+which takes about two thirds of a plain ``dvc repro``'s time on two cores; the tests after it
+run ``dvc repro`` and ``dvc status`` themselves.  That both give the same files and
+``dvc.lock`` is ``tests/test_determinism.py``'s (slow) whole-pipeline test."""
 
 import json
 
 import pytest
 import yaml
-from project_copy import dvc, import_everything, make_copy, ran_stages
+from project_copy import done_stages, dvc, import_everything, make_copy, ran_stages, repro_side_by_side
 
 from pipeline.config import load_params
 from pipeline.evaluation import report as rp
@@ -22,8 +28,8 @@ JUNK = {"pipeline/sim/.env.py.swp": "x", "pipeline/data/collect.py~": "x", "pipe
 @pytest.fixture(scope="module")
 def project(tmp_path_factory):
     root = make_copy(tmp_path_factory.mktemp("project"))
-    first = dvc(root, "repro").stdout
-    assert "collect@banana" in ran_stages(first)
+    done = done_stages(repro_side_by_side(root).stdout)
+    assert "collect@banana" in done and "report" in done, done
     return root
 
 
