@@ -12,10 +12,11 @@ import hashlib
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Dict, List, Sequence
 
-from pipeline.bench.repro import copy_project
+from pipeline.bench.repro import copy_project, parallel_stage_times
 
 OUTPUTS = ("data", "models", "metrics", "plots", "reports")
 # every module of the package, imported the way any CLI call or test run imports it
@@ -79,5 +80,6 @@ def ran_stages(dvc_output: str) -> List[str]:
 
 
 def done_stages(repro_output: str) -> List[str]:
-    """The stages a ``python -m pipeline.repro`` output says it ran and finished."""
-    return [line.split("] done ", 1)[1].split(" in ")[0] for line in repro_output.splitlines() if "] done " in line]
+    """The stages a ``python -m pipeline.repro`` output says it ran and finished (read as
+    ``bench repro --jobs`` reads them)."""
+    return list(parallel_stage_times(repro_output.splitlines(), time.perf_counter)[0])
